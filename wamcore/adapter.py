@@ -1,0 +1,338 @@
+"""The backbone adapter interface: a canonical batch in, contextual tokens and query states out.
+
+Everything backbone-specific (chat template, image preprocessing, image arguments,
+placeholder tokens, vocabulary handling) lives in a subclass. The base class owns what is
+the same for every backbone: validating the batch, the learned query embeddings, injecting
+them through ``inputs_embeds``, hidden-size alignment, freeze groups and truncation.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Sequence
+
+import torch
+from torch import nn
+
+from wamcore.specs import BackboneSpec, FreezeSpec, HiddenAlignment, QueryLayout, QuerySlices, SpecError
+
+MAIN_VIEW = "main"
+WRIST_VIEW = "wrist"
+
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def torch_dtype(name: str) -> torch.dtype:
+    return _DTYPES[name]
+
+
+class BatchError(ValueError):
+    """A canonical batch that does not meet the interface; the message names the field."""
+
+
+@dataclass
+class CanonicalBatch:
+    """What every adapter reads.
+
+    ``images`` maps a view name to a uint8 batch (B, H, W, 3). ``view_mask`` maps an
+    optional view to a bool (B,) tensor: False means the sample has no image for that view
+    (a missing wrist camera), and the adapter leaves that image out of the prompt.
+    """
+
+    instructions: list[str]
+    images: dict[str, torch.Tensor]
+    view_mask: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.instructions)
+
+    def validate(self, supported_views: Sequence[str]) -> None:
+        if not isinstance(self.instructions, (list, tuple)) or len(self.instructions) == 0:
+            raise BatchError("batch.instructions must be a non-empty list of strings")
+        for i, text in enumerate(self.instructions):
+            if not isinstance(text, str):
+                raise BatchError(f"batch.instructions[{i}] must be a str, got {type(text).__name__}")
+        if MAIN_VIEW not in self.images:
+            raise BatchError(f"batch.images has no {MAIN_VIEW!r} view (got {sorted(self.images)})")
+        b = self.batch_size
+        for view, img in self.images.items():
+            if view not in supported_views:
+                raise BatchError(f"batch.images[{view!r}]: unsupported view; this adapter reads {list(supported_views)}")
+            if not isinstance(img, torch.Tensor):
+                raise BatchError(f"batch.images[{view!r}] must be a torch.Tensor, got {type(img).__name__}")
+            if img.dtype != torch.uint8:
+                raise BatchError(f"batch.images[{view!r}] must be uint8, got {img.dtype}")
+            if img.ndim != 4 or img.shape[-1] != 3:
+                raise BatchError(f"batch.images[{view!r}] must have shape (B, H, W, 3), got {tuple(img.shape)}")
+            if img.shape[0] != b:
+                raise BatchError(
+                    f"batch.images[{view!r}] has batch size {img.shape[0]} but there are {b} instructions"
+                )
+        for view, mask in self.view_mask.items():
+            if view == MAIN_VIEW:
+                raise BatchError("batch.view_mask cannot mask the main view")
+            if view not in self.images:
+                raise BatchError(f"batch.view_mask[{view!r}] given but batch.images has no such view")
+            if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != (b,):
+                raise BatchError(f"batch.view_mask[{view!r}] must be a bool tensor of shape ({b},)")
+
+    def present(self, view: str, index: int) -> bool:
+        """Whether sample ``index`` has an image for ``view``."""
+        if view not in self.images:
+            return False
+        mask = self.view_mask.get(view)
+        return True if mask is None else bool(mask[index])
+
+    def select(self, indices: Sequence[int]) -> "CanonicalBatch":
+        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        return CanonicalBatch(
+            instructions=[self.instructions[i] for i in indices],
+            images={v: x[idx] for v, x in self.images.items()},
+            view_mask={v: m[idx] for v, m in self.view_mask.items()},
+        )
+
+
+@dataclass
+class PreparedInputs:
+    """What an adapter's ``prepare`` returns: token ids (left-padded, queries at the end),
+    their attention mask, and the backbone-specific keyword arguments for the forward."""
+
+    input_ids: torch.Tensor
+    attention_mask: torch.Tensor
+    model_kwargs: dict[str, Any]
+
+
+@dataclass
+class BackboneOutput:
+    """Contextual tokens and query states, all at the core width."""
+
+    tokens: torch.Tensor  # (B, L, D)
+    attention_mask: torch.Tensor  # (B, L) bool, False at padding
+    latent_action_states: torch.Tensor  # (B, num_latent_action, D)
+    flow_states: torch.Tensor  # (B, num_flow, D)
+    slices: QuerySlices
+    backbone_hidden: torch.Tensor | None = None  # (B, L, backbone width), before alignment
+
+
+class BackboneAdapter(nn.Module):
+    """Base of every backbone adapter.
+
+    A subclass sets the class attributes and implements ``build_backbone``,
+    ``register_placeholders``, ``prepare``, ``embed_tokens``, ``run_backbone``,
+    ``backbone_groups``, ``language_layers`` and ``text_config``.
+    """
+
+    name: ClassVar[str]
+    backbone_class: ClassVar[str]
+    default_model: ClassVar[str]
+    default_hidden_size: ClassVar[int]
+    supported_views: ClassVar[tuple[str, ...]] = (MAIN_VIEW, WRIST_VIEW)
+    #: placeholder tokens of the two query groups; distinct, so no position is told apart by order
+    latent_action_token: ClassVar[str] = "<|wam_latent_action|>"
+    flow_token: ClassVar[str] = "<|wam_flow|>"
+
+    def __init__(self, spec: BackboneSpec, layout: QueryLayout | None = None, core_width: int | None = None):
+        super().__init__()
+        if spec.adapter != self.name:
+            raise SpecError(f"backbone.adapter is {spec.adapter!r} but this is the {self.name!r} adapter")
+        self.spec = spec
+        self.layout = layout or QueryLayout()
+        self.backbone = self.build_backbone(spec)
+        if spec.num_language_layers is not None:
+            self._truncate(spec.num_language_layers)
+        hidden = self.backbone_hidden_size()
+        self.alignment = HiddenAlignment.resolve(hidden, core_width or hidden, spec.alignment)
+        self.align = (
+            nn.Identity()
+            if self.alignment.projection == "identity"
+            else nn.Linear(hidden, self.alignment.core_width)
+        )
+        dtype = torch_dtype(spec.dtype)
+        gen = torch.Generator().manual_seed(spec.seed + 1)
+        std = 0.02
+        self.latent_action_queries = nn.Parameter(
+            (torch.randn(self.layout.num_latent_action, hidden, generator=gen) * std).to(dtype)
+        )
+        self.flow_queries = nn.Parameter((torch.randn(self.layout.num_flow, hidden, generator=gen) * std).to(dtype))
+        if isinstance(self.align, nn.Linear):
+            self.align.to(dtype)
+        self.latent_action_token_id, self.flow_token_id = self.register_placeholders()
+
+    # ------------------------------------------------------------------ subclass duties
+
+    def build_backbone(self, spec: BackboneSpec) -> nn.Module:
+        """Build the native transformers model (``from_pretrained`` or the tiny preset) and
+        the tokenizer / image processor it needs."""
+        raise NotImplementedError
+
+    def register_placeholders(self) -> tuple[int, int]:
+        """Make the two placeholder tokens known; return their ids. If the vocabulary has no
+        unused rows, grow it and keep the original rows unchanged."""
+        raise NotImplementedError
+
+    def prepare(self, batch: CanonicalBatch) -> PreparedInputs:
+        """Prompt, images and image arguments for the backbone. Left padding; the query
+        placeholders are the last ``layout.num_queries`` positions of every row."""
+        raise NotImplementedError
+
+    def embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def run_backbone(self, prepared: PreparedInputs, inputs_embeds: torch.Tensor) -> torch.Tensor:
+        """Last hidden state (B, L, backbone width) through the model's public forward."""
+        raise NotImplementedError
+
+    def backbone_groups(self) -> dict[str, list[str]]:
+        """Freeze groups of the backbone: group name -> fnmatch patterns over parameter
+        names relative to this adapter (e.g. ``backbone.visual.*``)."""
+        raise NotImplementedError
+
+    def language_layers(self) -> nn.ModuleList:
+        """The decoder layers of the language model (for truncation)."""
+        raise NotImplementedError
+
+    def text_config(self) -> Any:
+        """The config of the language model (the text tower where the model has one)."""
+        raise NotImplementedError
+
+    def original_vocab_size(self) -> int:
+        """Rows of the token embedding that came with the checkpoint."""
+        raise NotImplementedError
+
+    def save_processor(self, folder: str) -> None:
+        """Write tokenizer and image processor files beside a checkpoint (optional)."""
+
+    # ------------------------------------------------------------------ shared mechanics
+
+    def backbone_hidden_size(self) -> int:
+        return int(self.text_config().hidden_size)
+
+    @property
+    def core_width(self) -> int:
+        return self.alignment.core_width
+
+    def _truncate(self, keep: int) -> None:
+        layers = self.language_layers()
+        total = len(layers)
+        if keep > total:
+            raise SpecError(
+                f"backbone.num_language_layers={keep} but the language model has only {total} layers"
+            )
+        del layers[keep:]
+        cfg = self.text_config()
+        cfg.num_hidden_layers = keep
+        if getattr(cfg, "layer_types", None) is not None:
+            cfg.layer_types = list(cfg.layer_types)[:keep]
+
+    def parameter_groups(self) -> dict[str, list[str]]:
+        """Every parameter of the adapter, in exactly one named group."""
+        patterns = dict(self.backbone_groups())
+        patterns["query_embeddings"] = ["latent_action_queries", "flow_queries"]
+        patterns["alignment"] = ["align.*"]
+        names = [n for n, _ in self.named_parameters()]
+        members: dict[str, list[str]] = {g: [] for g in patterns}
+        for n in names:
+            hit = [g for g, pats in patterns.items() if any(fnmatch.fnmatchcase(n, p) for p in pats)]
+            if len(hit) > 1:
+                raise SpecError(f"{self.name}: parameter {n!r} matches several groups {hit}")
+            if not hit:
+                raise SpecError(f"{self.name}: parameter {n!r} belongs to no freeze group")
+            members[hit[0]].append(n)
+        return {g: m for g, m in members.items() if m or g != "alignment"}
+
+    def apply_freeze(self, freeze: FreezeSpec) -> dict[str, dict[str, int]]:
+        """Set ``requires_grad`` from the spec; return per-group counts (for the log)."""
+        groups = self.parameter_groups()
+        trainable = freeze.resolve(groups)
+        params = dict(self.named_parameters())
+        for n, flag in trainable.items():
+            params[n].requires_grad_(flag)
+        return {
+            g: {
+                "trainable": sum(params[n].numel() for n in names if trainable[n]),
+                "frozen": sum(params[n].numel() for n in names if not trainable[n]),
+            }
+            for g, names in groups.items()
+        }
+
+    def query_embeddings(self) -> torch.Tensor:
+        first, second = (
+            (self.latent_action_queries, self.flow_queries)
+            if self.layout.order == "latent_action_first"
+            else (self.flow_queries, self.latent_action_queries)
+        )
+        return torch.cat([first, second], dim=0)
+
+    def forward(self, batch: CanonicalBatch) -> BackboneOutput:
+        batch.validate(self.supported_views)
+        prepared = self.prepare(batch)
+        ids = prepared.input_ids
+        b, seq_len = ids.shape
+        slices = self.layout.slices(seq_len)
+        self._check_placeholders(ids, slices)
+        embeds = self.embed_tokens(ids)
+        q = self.query_embeddings().to(embeds.dtype)
+        n = self.layout.num_queries
+        # The queries replace the placeholder rows; concatenation keeps autograd simple.
+        embeds = torch.cat([embeds[:, : seq_len - n], q.unsqueeze(0).expand(b, -1, -1)], dim=1)
+        hidden = self.run_backbone(prepared, embeds)
+        if hidden.shape[:2] != (b, seq_len):
+            raise RuntimeError(
+                f"{self.name}: backbone returned hidden states of shape {tuple(hidden.shape)}, "
+                f"expected ({b}, {seq_len}, ...)"
+            )
+        aligned = self.align(hidden)
+        return BackboneOutput(
+            tokens=aligned,
+            attention_mask=prepared.attention_mask.bool(),
+            latent_action_states=aligned[:, slices.latent_action.as_slice()],
+            flow_states=aligned[:, slices.flow.as_slice()],
+            slices=slices,
+            backbone_hidden=hidden,
+        )
+
+    def _check_placeholders(self, ids: torch.Tensor, slices: QuerySlices) -> None:
+        la = ids[:, slices.latent_action.as_slice()]
+        fl = ids[:, slices.flow.as_slice()]
+        if not bool((la == self.latent_action_token_id).all()) or not bool((fl == self.flow_token_id).all()):
+            raise RuntimeError(
+                f"{self.name}: prepare() must end every row with the query placeholders "
+                f"({self.layout.num_queries} positions)"
+            )
+
+    # ------------------------------------------------------------------ introspection
+
+    @classmethod
+    def describe(cls) -> dict[str, Any]:
+        return {
+            "name": cls.name,
+            "backbone_class": cls.backbone_class,
+            "default_model": cls.default_model,
+            "hidden_size": cls.default_hidden_size,
+            "views": list(cls.supported_views),
+        }
+
+    @classmethod
+    def tiny_spec(cls, hidden_size: int | None = None, **overrides: Any) -> BackboneSpec:
+        return BackboneSpec(adapter=cls.name, preset="tiny", preset_hidden_size=hidden_size, **overrides)
+
+
+def images_for_sample(batch: CanonicalBatch, index: int, views: Sequence[str]) -> list[tuple[str, torch.Tensor]]:
+    """The (view, HxWx3 uint8) images of one sample, in the adapter's view order, skipping
+    masked views."""
+    return [(v, batch.images[v][index]) for v in views if batch.present(v, index)]
+
+
+def left_pad(rows: Sequence[Sequence[int]], pad_id: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Left-pad token rows to one length; return ids and attention mask."""
+    width = max(len(r) for r in rows)
+    ids = torch.full((len(rows), width), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(rows), width), dtype=torch.long)
+    for i, r in enumerate(rows):
+        if r:
+            ids[i, width - len(r):] = torch.as_tensor(list(r), dtype=torch.long)
+            mask[i, width - len(r):] = 1
+    return ids, mask
+

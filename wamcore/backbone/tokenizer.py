@@ -1,0 +1,34 @@
+"""A small byte-level tokenizer for tiny presets.
+
+No hub vocabulary can be downloaded here, so the tiny presets build this one: byte-level
+BPE with no merges (256 byte tokens, so any text, non-ASCII included, tokenizes) plus the
+model's special tokens. It is a real ``PreTrainedTokenizerFast`` and saves and loads like
+the hub tokenizers do.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+from transformers import PreTrainedTokenizerFast
+
+
+def build_byte_tokenizer(
+    special_tokens: Sequence[str], pad_token: str = "<|pad|>", padding_side: str = "left"
+) -> PreTrainedTokenizerFast:
+    """Byte-level tokenizer: ids 0..len(specials)-1 are the special tokens in order, then
+    the 256 byte symbols. ``pad_token`` is added as a special token if not listed."""
+    specials = list(dict.fromkeys([*special_tokens, pad_token]))
+    vocab = {tok: i for i, tok in enumerate(specials)}
+    for sym in pre_tokenizers.ByteLevel.alphabet():
+        vocab.setdefault(sym, len(vocab))
+    core = Tokenizer(models.BPE(vocab=vocab, merges=[], fuse_unk=False))
+    core.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
+    core.decoder = decoders.ByteLevel()
+    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token=pad_token, padding_side=padding_side)
+    tok.add_special_tokens({"additional_special_tokens": [t for t in specials if t != pad_token]})
+    # special tokens must keep the ids given above
+    for t in specials:
+        assert tok.convert_tokens_to_ids(t) == vocab[t], t
+    return tok

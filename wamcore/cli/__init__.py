@@ -1,0 +1,1 @@
+"""The ``wamcore`` command line. Each ``cmd_*.py`` module here adds its subcommands."""
