@@ -21,7 +21,7 @@ def build_byte_tokenizer(
     the 256 byte symbols. ``pad_token`` is added as a special token if not listed."""
     specials = list(dict.fromkeys([*special_tokens, pad_token]))
     vocab = {tok: i for i, tok in enumerate(specials)}
-    for sym in pre_tokenizers.ByteLevel.alphabet():
+    for sym in sorted(pre_tokenizers.ByteLevel.alphabet()):  # the alphabet is a set: sort for stable ids
         vocab.setdefault(sym, len(vocab))
     core = Tokenizer(models.BPE(vocab=vocab, merges=[], fuse_unk=False))
     core.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)

@@ -1,1 +1,104 @@
-"""pytest plugin (entry point ``pytest11``): the ``--adapter`` option of the contract suite."""
+"""pytest plugin (entry point ``pytest11``) of the adapter contract suite.
+
+``pytest contract_tests --adapter NAME`` in this repository, or, anywhere wamcore is
+installed, ``pytest --pyargs wamcore.contract --adapter NAME``. ``--adapter all`` (the
+default) runs every installed adapter.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+_measurements: dict[str, dict[str, dict]] = {}
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("wamcore", "wamcore adapter contract suite")
+    group.addoption("--adapter", action="append", default=None, metavar="NAME",
+                    help="adapter(s) to check: a name, a comma-separated list, or 'all' (default)")
+    group.addoption("--contract-examples", type=float, default=1.0, metavar="FACTOR",
+                    help="scale the number of hypothesis examples per clause")
+    group.addoption("--contract-report", default=None, metavar="FILE",
+                    help="write the clause measurements (query-state change, ...) as JSON")
+
+
+def selected_adapters(config: pytest.Config) -> list[str]:
+    from wamcore.plugins import UnknownAdapterError, get_adapter_class, list_adapters
+
+    raw = config.getoption("--adapter") or ["all"]
+    names = [n.strip() for item in raw for n in item.split(",") if n.strip()]
+    if "all" in names:
+        return [a.name for a in list_adapters()]
+    for n in names:
+        try:
+            get_adapter_class(n)
+        except UnknownAdapterError as exc:
+            raise pytest.UsageError(str(exc)) from exc
+    return names
+
+
+def pytest_report_header(config: pytest.Config) -> list[str]:
+    from wamcore.plugins import list_adapters
+
+    try:
+        chosen = set(selected_adapters(config))
+    except pytest.UsageError:
+        return []
+    lines = []
+    for info in list_adapters():
+        if info.name in chosen:
+            d = info.describe()
+            lines.append(f"wamcore adapter: {d['name']} {d['version']} ({d['distribution']}), "
+                         f"backbone {d['backbone_class']}, hidden size {d['hidden_size']}")
+    return lines
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    if "contract_adapter_name" in metafunc.fixturenames:
+        names = selected_adapters(metafunc.config)
+        metafunc.parametrize("contract_adapter_name", names, ids=names, scope="session")
+
+
+_subjects: dict[str, object] = {}
+
+
+@pytest.fixture(scope="session")
+def contract_subject(contract_adapter_name: str):
+    from wamcore.contract.clauses import ContractSubject
+    from wamcore.plugins import get_adapter_class
+
+    if contract_adapter_name not in _subjects:
+        _subjects[contract_adapter_name] = ContractSubject(get_adapter_class(contract_adapter_name))
+    return _subjects[contract_adapter_name]
+
+
+@pytest.fixture
+def contract_examples(request: pytest.FixtureRequest):
+    from wamcore.contract.clauses import DEFAULT_EXAMPLES
+
+    factor = request.config.getoption("--contract-examples")
+    return lambda key: max(1, round(DEFAULT_EXAMPLES[key] * factor))
+
+
+@pytest.fixture
+def contract_record():
+    def record(adapter: str, clause: str, values: dict) -> None:
+        if values:
+            _measurements.setdefault(adapter, {})[clause] = values
+    return record
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    if not _measurements:
+        return
+    terminalreporter.section("wamcore contract measurements")
+    for adapter, clauses in sorted(_measurements.items()):
+        for clause, values in clauses.items():
+            shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
+            terminalreporter.write_line(f"{adapter:12s} {clause:24s} {shown}")
+    path = config.getoption("--contract-report")
+    if path:
+        with open(path, "w", encoding="utf-8") as fh:
+            json.dump(_measurements, fh, indent=2, default=str)

@@ -114,7 +114,14 @@ def _collect() -> dict[str, AdapterInfo]:
                 )
             found[cls.name] = AdapterInfo(cls.name, cls, _plugin, _dist, _ver)
 
-        impl.function(register=register)
+        try:
+            impl.function(register=register)
+        except Exception as exc:  # a plugin whose hook breaks is reported, the others still register
+            failure = PluginFailure(plugin_name, dist, f"{type(exc).__name__}: {exc}")
+            if failure not in _failures:
+                _failures.append(failure)
+                warnings.warn(f"wamcore: adapter plugin {plugin_name!r} ({dist}) failed to register: {exc}",
+                              stacklevel=2)
     return found
 
 

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Set up a fresh machine: system packages for offscreen MuJoCo rendering, the pinned heavy
+# dependencies in the base interpreter, and .venv (which sees them) with wamcore, the three
+# first-party adapters and the example adapter installed editable.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY="${PYTHON:-python3}"
+
+if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+  need=""
+  for p in libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libglib2.0-0; do
+    dpkg -s "$p" >/dev/null 2>&1 || need="$need $p"
+  done
+  if [ -n "$need" ]; then
+    echo "[setup] apt-get install$need"
+    apt-get update -qq >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $need >/dev/null
+  fi
+fi
+
+echo "[setup] pinned dependencies into $($PY -c 'import sys; print(sys.prefix)')"
+# torch first and pinned: an unpinned torch would pull a multi-GB CUDA build.
+"$PY" -m pip install -q --disable-pip-version-check torch==2.13.0
+"$PY" -m pip install -q --disable-pip-version-check -r scripts/requirements.txt
+
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv (with the base interpreter's packages visible)"
+  "$PY" -m venv --system-site-packages .venv
+fi
+pkgs=(-e . -e adapters/qwen3vl -e adapters/qwen35 -e adapters/minicpmv)
+for ex in examples/*/pyproject.toml; do
+  [ -f "$ex" ] && pkgs+=(-e "$(dirname "$ex")")
+done
+echo "[setup] installing wamcore and adapters into .venv"
+.venv/bin/pip install -q --disable-pip-version-check --no-build-isolation "${pkgs[@]}"
+.venv/bin/wamcore adapters

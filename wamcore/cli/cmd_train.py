@@ -1,0 +1,26 @@
+"""``wamcore train stage1|stage2 --config RUN.yaml``; multi-GPU / multi-node under torchrun."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train stage 1 (latent world model) or stage 2 (policy)",
+                       description="Single process: wamcore train stage2 --config run.yaml. Several GPUs or "
+                                   "nodes: torchrun --nproc_per_node N -m wamcore.cli.main train stage2 --config run.yaml")
+    p.add_argument("stage", choices=["stage1", "stage2"])
+    p.add_argument("--config", required=True, help="run config (YAML or JSON) with policy, data and stage sections")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from wamcore.train.config import load_run_config
+    from wamcore.train.loop import train
+    from wamcore.train.stages import Stage1Runner, Stage2Runner
+
+    cfg = load_run_config(args.config)
+    runner = Stage1Runner() if args.stage == "stage1" else Stage2Runner()
+    result = train(cfg, runner, progress=not args.quiet)
+    print(f"{args.stage}: finished at step {result.last_metrics.get('step', '?')}; "
+          f"checkpoint {result.final_checkpoint}; metrics {result.run_dir / 'metrics.jsonl'}")
+    return 0

@@ -1,0 +1,11 @@
+"""The adapter contract suite; collected by ``pytest --pyargs wamcore.contract``."""
+
+import pytest
+
+from wamcore.contract.clauses import CLAUSES, run_clause
+
+
+@pytest.mark.parametrize("clause", list(CLAUSES), ids=[f"clause{c.number}-{c.key}" for c in CLAUSES.values()])
+def test_adapter_contract(contract_subject, contract_adapter_name, clause, contract_examples, contract_record):
+    values = run_clause(clause, contract_subject, contract_examples(clause))
+    contract_record(contract_adapter_name, clause, values)

@@ -1,0 +1,173 @@
+"""The policy config: one YAML file, validated by the specs, saved with every checkpoint.
+
+Swapping backbones is one edit: ``backbone.adapter`` (and ``backbone.model``). Widths that
+follow from other fields (the expert's backbone width, the mapper's input width, the visual
+token shape) are filled in when left out, and an error when given and contradictory.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import Field, PositiveFloat, PositiveInt, ValidationError, model_validator
+
+from wamcore.action.spec import FlowExpertSpec
+from wamcore.specs import SPEC_VERSION, BackboneSpec, FreezeSpec, QueryLayout, SpecError, StrictModel
+from wamcore.vision.encoder import VisionEncoderSpec
+from wamcore.world.mapper import LatentMapperSpec
+from wamcore.world.model import WorldModelSpec
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be read or validated; the message names the file and field."""
+
+
+class ActionSpec(StrictModel):
+    """The action chunk and its timing. ``chunk_duration_s`` must equal horizon / control rate."""
+
+    action_dim: PositiveInt = 7
+    horizon: PositiveInt = 50
+    control_rate_hz: PositiveFloat = 20.0
+    chunk_duration_s: PositiveFloat = 2.5
+    state_dim: int = Field(default=8, ge=0)
+    normalization: Literal["mean_std", "quantile", "identity"] = "mean_std"
+    action_key: str = "action"
+    state_key: str = "observation.state"
+
+    @model_validator(mode="after")
+    def _timing(self) -> "ActionSpec":
+        expect = self.horizon / self.control_rate_hz
+        if abs(expect - self.chunk_duration_s) > 1e-6:
+            raise ValueError(
+                f"action.chunk_duration_s={self.chunk_duration_s} contradicts action.horizon={self.horizon} at "
+                f"action.control_rate_hz={self.control_rate_hz} (expected {expect:g} s)"
+            )
+        return self
+
+
+class Stage2LossSpec(StrictModel):
+    """L_S2 = L_flow + lambda_p L_subgoal + lambda_d L_distill (paper eq. 7)."""
+
+    lambda_subgoal: float = Field(default=0.1, ge=0)
+    lambda_distill: float = Field(default=0.1, ge=0)
+    detach_future_target: bool = True
+    num_noise_samples: PositiveInt = 2
+
+
+class PolicyConfig(StrictModel):
+    version: int = SPEC_VERSION
+    name: str = "acrosswam"
+    core_width: PositiveInt = 1024
+    backbone: BackboneSpec
+    layout: QueryLayout = QueryLayout()
+    vision: VisionEncoderSpec
+    world: WorldModelSpec
+    mapper: LatentMapperSpec
+    expert: FlowExpertSpec
+    action: ActionSpec = ActionSpec()
+    loss: Stage2LossSpec = Stage2LossSpec()
+    freeze: FreezeSpec = FreezeSpec()
+    #: view name of the adapter -> dataset camera key
+    views: dict[str, str] = Field(
+        default_factory=lambda: {"main": "observation.images.image", "wrist": "observation.images.wrist_image"}
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _derive(cls, data: Any) -> Any:
+        """Fill widths that follow from other fields; keep what the user gave for checking."""
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        core = data.get("core_width", 1024)
+        world, action, expert, mapper = (_as_dict(data.get(k)) for k in ("world", "action", "expert", "mapper"))
+        derived_expert = {
+            "backbone_width": core,
+            "feature_dim": world.get("feature_dim", 768),
+            "num_visual_tokens": world.get("num_tokens", 256),
+            "action_dim": action.get("action_dim", 7),
+            "horizon": action.get("horizon", 50),
+            "state_dim": action.get("state_dim", 8),
+        }
+        for k, v in derived_expert.items():
+            expert.setdefault(k, v)
+        mapper.setdefault("core_width", core)
+        mapper.setdefault("latent_dim", world.get("latent_dim", 32))
+        world.setdefault("state_dim", action.get("state_dim", 8))
+        data.update(world=world, expert=expert, mapper=mapper)
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "PolicyConfig":
+        checks = [
+            ("expert.backbone_width", self.expert.backbone_width, "core_width", self.core_width),
+            ("expert.feature_dim", self.expert.feature_dim, "world.feature_dim", self.world.feature_dim),
+            ("expert.num_visual_tokens", self.expert.num_visual_tokens, "world.num_tokens", self.world.num_tokens),
+            ("expert.action_dim", self.expert.action_dim, "action.action_dim", self.action.action_dim),
+            ("expert.horizon", self.expert.horizon, "action.horizon", self.action.horizon),
+            ("expert.state_dim", self.expert.state_dim, "action.state_dim", self.action.state_dim),
+            ("world.state_dim", self.world.state_dim, "action.state_dim", self.action.state_dim),
+            ("mapper.core_width", self.mapper.core_width, "core_width", self.core_width),
+            ("mapper.latent_dim", self.mapper.latent_dim, "world.latent_dim", self.world.latent_dim),
+        ]
+        for a, va, b, vb in checks:
+            if va != vb:
+                raise ValueError(f"{a}={va} contradicts {b}={vb}")
+        if "main" not in self.views:
+            raise ValueError(f"views must map the 'main' view to a dataset camera key, got {sorted(self.views)}")
+        return self
+
+    # ------------------------------------------------------------------ files
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<dict>") -> "PolicyConfig":
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(f"{source}: invalid policy config:\n{_format_errors(exc)}") from exc
+
+    def to_json_dict(self) -> dict:
+        return self.model_dump(mode="json")
+
+
+def _as_dict(section: Any) -> dict:
+    if isinstance(section, StrictModel):
+        return section.model_dump()
+    return dict(section or {})
+
+
+def _format_errors(exc: ValidationError) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        lines.append(f"  {loc}: {err['msg']}")
+    return "\n".join(lines)
+
+
+def read_config_file(path: str | Path) -> dict:
+    """A YAML or JSON mapping from ``path``, with errors that name the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: config file not found")
+    try:
+        text = p.read_text(encoding="utf-8")
+        data = json.loads(text) if p.suffix == ".json" else yaml.safe_load(text)
+    except (yaml.YAMLError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid {'JSON' if p.suffix == '.json' else 'YAML'}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_policy_config(path: str | Path) -> PolicyConfig:
+    data = read_config_file(path)
+    if "policy" in data and isinstance(data["policy"], dict):
+        data = data["policy"]
+    return PolicyConfig.from_dict(data, source=str(path))
+
+
+__all__ = ["ActionSpec", "ConfigError", "PolicyConfig", "Stage2LossSpec", "SpecError", "load_policy_config",
+           "read_config_file"]

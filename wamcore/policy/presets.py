@@ -1,0 +1,47 @@
+"""Ready-made policy configs: ``tiny`` (tests, the demo) and ``paper`` (appendix A sizes)."""
+
+from __future__ import annotations
+
+from wamcore.policy.config import PolicyConfig
+
+
+def tiny_policy_config(adapter: str = "qwen35", **overrides) -> PolicyConfig:
+    """Real classes at test sizes, random weights: runs on a laptop CPU in seconds."""
+    data = {
+        "name": f"tiny-{adapter}",
+        "core_width": 32,
+        "backbone": {"adapter": adapter, "preset": "tiny", "image_size": 32, "max_instruction_tokens": 48},
+        "vision": {"preset": "tiny", "image_size": 16},
+        "world": {"feature_dim": 32, "num_tokens": 64, "width": 64, "depth": 2, "heads": 4, "teacher_depth": 1,
+                  "state_hidden": 64},
+        "mapper": {"heads": 4},
+        "expert": {"hidden": 64, "layers": 4, "heads": 4, "time_embed_dim": 32},
+        "action": {"horizon": 8, "control_rate_hz": 20.0, "chunk_duration_s": 0.4},
+    }
+    for k, v in overrides.items():
+        data[k] = {**data[k], **v} if isinstance(v, dict) and isinstance(data.get(k), dict) else v
+    return PolicyConfig.from_dict(data, source="preset:tiny")
+
+
+def paper_policy_config(adapter: str = "qwen35", model: str | None = None, **overrides) -> PolicyConfig:
+    """Appendix A: 1024-D core, 8 + 8 queries, d_z 32, DiT 1024 x 16 layers x 16 heads, H = 50,
+    10 steps; LaWAM's decoder (1024 x 12) on DINOv3 ViT-B/16 at 256 px (256 tokens of 768).
+
+    The paper's H = 50 over 1.2 s implies ~41.7 Hz; LIBERO data is 20 Hz, so the chunk here
+    spans 2.5 s at the data rate.
+    """
+    defaults = {"qwen35": "Qwen/Qwen3.5-0.8B", "qwen3vl": "Qwen/Qwen3-VL-2B-Instruct", "minicpmv": "openbmb/MiniCPM-V-4.6"}
+    data = {
+        "name": f"paper-{adapter}",
+        "core_width": 1024,
+        "backbone": {"adapter": adapter, "model": model or defaults.get(adapter, adapter), "dtype": "bfloat16",
+                     "image_size": 224},
+        "vision": {"model": "facebook/dinov3-vitb16-pretrain-lvd1689m", "image_size": 256},
+        "world": {"feature_dim": 768, "num_tokens": 256, "width": 1024, "depth": 12, "heads": 16},
+        "mapper": {"heads": 16},
+        "expert": {"hidden": 1024, "layers": 16, "heads": 16, "num_integration_steps": 10},
+        "action": {"horizon": 50, "control_rate_hz": 20.0, "chunk_duration_s": 2.5},
+    }
+    for k, v in overrides.items():
+        data[k] = {**data[k], **v} if isinstance(v, dict) and isinstance(data.get(k), dict) else v
+    return PolicyConfig.from_dict(data, source="preset:paper")

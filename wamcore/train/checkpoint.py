@@ -1,0 +1,186 @@
+"""Checkpoints: a folder with safetensors weights, JSON config and normalisation stats.
+
+::
+
+    config.json            kind (stage1 / stage2), step, policy / train / data configs, versions
+    model.safetensors      every state-dict key (tensors shared between keys stored once each key)
+    normalization.json     the statistics actions and states were normalised with
+    optimizer.safetensors  AdamW moments, keyed by parameter name (for exact resume)
+    optimizer.json         param groups and step counters
+
+Nothing is unpickled: loading reads safetensors and JSON only.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from wamcore.io import atomic_folder, atomic_write_json, library_versions
+
+FORMAT = "wamcore-checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or does not fit the model; names the file and key."""
+
+
+@dataclass
+class Checkpoint:
+    path: Path
+    meta: dict[str, Any]
+
+    @property
+    def kind(self) -> str:
+        return self.meta["kind"]
+
+    @property
+    def step(self) -> int:
+        return int(self.meta["step"])
+
+    @property
+    def policy_config(self) -> dict:
+        return self.meta["policy"]
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        return read_tensors(self.path / "model.safetensors")
+
+    def normalization(self) -> dict | None:
+        p = self.path / "normalization.json"
+        return json.loads(p.read_text()) if p.is_file() else None
+
+
+def read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: file not found")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
+
+
+def unshared_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """safetensors refuses tensors that share memory; give every key its own contiguous copy."""
+    seen: set[tuple[int, int]] = set()
+    out = {}
+    for k, t in state.items():
+        t = t.detach()
+        key = (t.untyped_storage().data_ptr(), t.storage_offset()) if t.numel() else (id(t), 0)
+        if key in seen or not t.is_contiguous():
+            t = t.contiguous().clone()
+        else:
+            seen.add(key)
+        out[k] = t.cpu()
+    return out
+
+
+def optimizer_tensors(optimizer: torch.optim.Optimizer, names: dict[int, str]) -> tuple[dict, dict]:
+    """AdamW state keyed by parameter name, and the JSON side (groups, step counters)."""
+    sd = optimizer.state_dict()
+    tensors, steps = {}, {}
+    for idx, st in sd["state"].items():
+        name = names[idx]
+        for k, v in st.items():
+            if k == "step":
+                steps[name] = float(v)
+            elif isinstance(v, torch.Tensor):
+                tensors[f"{name}::{k}"] = v.detach().cpu().contiguous()
+    groups = [{k: v for k, v in g.items() if k != "params"} | {"params": [names[i] for i in g["params"]]}
+              for g in sd["param_groups"]]
+    return tensors, {"param_groups": groups, "steps": steps}
+
+
+def save_checkpoint(folder: str | Path, *, kind: str, step: int, model: nn.Module, configs: dict[str, Any],
+                    normalization: dict | None = None, optimizer: torch.optim.Optimizer | None = None,
+                    param_names: dict[int, str] | None = None, extra: dict | None = None) -> Path:
+    folder = Path(folder)
+    with atomic_folder(folder, overwrite=True) as tmp:
+        save_file(unshared_state(model.state_dict()), str(tmp / "model.safetensors"))
+        meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind, "step": step, **configs,
+                "versions": library_versions(), **(extra or {})}
+        atomic_write_json(tmp / "config.json", meta)
+        if normalization is not None:
+            atomic_write_json(tmp / "normalization.json", normalization)
+        if optimizer is not None:
+            tensors, side = optimizer_tensors(optimizer, param_names or {})
+            save_file(tensors, str(tmp / "optimizer.safetensors"))
+            atomic_write_json(tmp / "optimizer.json", side)
+    return folder
+
+
+def open_checkpoint(folder: str | Path, kind: str | None = None) -> Checkpoint:
+    folder = Path(folder)
+    cfg = folder / "config.json"
+    if not folder.is_dir():
+        raise CheckpointError(f"{folder}: checkpoint folder not found")
+    if not cfg.is_file():
+        raise CheckpointError(f"{cfg}: missing (not a wamcore checkpoint folder)")
+    try:
+        meta = json.loads(cfg.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{cfg}: not valid JSON ({exc})") from exc
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{cfg}: field 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{cfg}: field 'format_version' is {meta.get('format_version')!r}, "
+                              f"this wamcore reads {FORMAT_VERSION}")
+    if kind is not None and meta.get("kind") != kind:
+        raise CheckpointError(f"{cfg}: field 'kind' is {meta.get('kind')!r}, expected {kind!r}")
+    return Checkpoint(folder, meta)
+
+
+def load_into(module: nn.Module, tensors: dict[str, torch.Tensor], source: str | Path, prefix: str = "") -> None:
+    """Strictly copy ``tensors`` (keys under ``prefix``) into ``module``; every mismatch names the key."""
+    own = module.state_dict()
+    given = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+    missing = sorted(set(own) - set(given))
+    unexpected = sorted(set(given) - set(own))
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''} ({len(missing)})")
+        if unexpected:
+            parts.append(f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''} ({len(unexpected)})")
+        raise CheckpointError(f"{source}: does not fit this architecture: {'; '.join(parts)}")
+    for k, t in own.items():
+        if tuple(given[k].shape) != tuple(t.shape):
+            raise CheckpointError(f"{source}: key {prefix + k!r} has shape {tuple(given[k].shape)}, "
+                                  f"the model expects {tuple(t.shape)}")
+        if given[k].dtype != t.dtype:
+            raise CheckpointError(f"{source}: key {prefix + k!r} has dtype {given[k].dtype}, the model expects {t.dtype}")
+    module.load_state_dict(given, strict=True)
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, folder: Path, names: dict[int, str]) -> None:
+    side_path = folder / "optimizer.json"
+    if not side_path.is_file():
+        raise CheckpointError(f"{side_path}: missing (cannot resume the optimiser)")
+    side = json.loads(side_path.read_text())
+    tensors = read_tensors(folder / "optimizer.safetensors")
+    index = {n: i for i, n in names.items()}
+    sd = optimizer.state_dict()
+    if len(side["param_groups"]) != len(sd["param_groups"]):
+        raise CheckpointError(f"{side_path}: {len(side['param_groups'])} param groups, the optimiser has "
+                              f"{len(sd['param_groups'])}")
+    state: dict[int, dict] = {}
+    for key, t in tensors.items():
+        name, field = key.split("::", 1)
+        if name not in index:
+            raise CheckpointError(f"{folder / 'optimizer.safetensors'}: key {key!r} names no trainable parameter")
+        state.setdefault(index[name], {})[field] = t
+    for name, step in side["steps"].items():
+        state.setdefault(index[name], {})["step"] = torch.tensor(step)
+    groups = []
+    for saved, live in zip(side["param_groups"], sd["param_groups"]):
+        groups.append({**saved, "params": [index[n] for n in saved["params"]]})
+        if sorted(groups[-1]["params"]) != sorted(live["params"]):
+            raise CheckpointError(f"{side_path}: param group {saved.get('name')!r} holds other parameters than now")
+    optimizer.load_state_dict({"state": state, "param_groups": groups})

@@ -1,0 +1,83 @@
+"""Run configs: the policy plus what stage 1 and stage 2 train on and how."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, PositiveFloat, PositiveInt, ValidationError, model_validator
+
+from wamcore.policy.config import ConfigError, PolicyConfig, _format_errors, read_config_file
+from wamcore.specs import StrictModel
+
+
+class DataSpec(StrictModel):
+    """Where the LeRobot v3 dataset is and how samples are cut from it."""
+
+    dataset: str
+    #: frames between t and t + Delta (the Stage-1 pair and the Stage-2 subgoal)
+    delta: PositiveInt = 8
+    image_size: PositiveInt | None = None
+    #: episodes held out for validation (the last ones)
+    val_episodes: int = Field(default=0, ge=0)
+    num_workers: int = Field(default=0, ge=0)
+    #: Stage 1 only: cache DINOv3 features here (keyed by dataset, frame and encoder)
+    feature_cache: str | None = None
+
+
+class OptimSpec(StrictModel):
+    """AdamW with one learning rate per module group (appendix A)."""
+
+    lr_backbone: PositiveFloat = 1e-4
+    lr_expert: PositiveFloat = 1e-4
+    lr_world: PositiveFloat = 3e-4
+    lr_mapper: PositiveFloat = 1e-4
+    weight_decay: float = Field(default=0.01, ge=0)
+    betas: tuple[float, float] = (0.9, 0.95)
+    grad_clip: PositiveFloat = 1.0
+    warmup_steps: int = Field(default=0, ge=0)
+    schedule: Literal["constant", "cosine"] = "constant"
+
+
+class TrainSpec(StrictModel):
+    steps: PositiveInt = 1000
+    #: global batch (split evenly across ranks)
+    batch_size: PositiveInt = 8
+    seed: int = 0
+    optim: OptimSpec = OptimSpec()
+    output_dir: str
+    log_every: PositiveInt = 10
+    checkpoint_every: PositiveInt = 500
+    keep_checkpoints: PositiveInt = 2
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    #: bf16 autocast on CUDA when "auto"; never on CPU unless "bf16"
+    autocast: Literal["auto", "none", "bf16"] = "auto"
+    #: stage 2: the stage-1 checkpoint whose world model (teacher + decoder) starts the policy
+    init_from: str | None = None
+
+
+class RunConfig(StrictModel):
+    policy: PolicyConfig
+    data: DataSpec
+    stage1: TrainSpec | None = None
+    stage2: TrainSpec | None = None
+
+    @model_validator(mode="after")
+    def _some_stage(self) -> "RunConfig":
+        if self.stage1 is None and self.stage2 is None:
+            raise ValueError("give at least one of stage1 and stage2")
+        return self
+
+    def stage(self, name: Literal["stage1", "stage2"]) -> TrainSpec:
+        spec = getattr(self, name)
+        if spec is None:
+            raise ConfigError(f"the run config has no {name!r} section")
+        return spec
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    data = read_config_file(path)
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{path}: invalid run config:\n{_format_errors(exc)}") from exc

@@ -1,0 +1,224 @@
+"""The training loop shared by both stages: DDP, AdamW groups, clipping, checkpoints, resume.
+
+Every random draw of a step comes from generators seeded by (seed, step), drawn for the
+whole global batch and sliced per rank. So a resumed run repeats exactly what an
+uninterrupted one does, and N ranks see the same noise as one process on the same batch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from tqdm.auto import tqdm
+
+from wamcore.data.windows import collate
+from wamcore.io import atomic_write_json, library_versions
+from wamcore.train import distributed as D
+from wamcore.train.checkpoint import load_into, load_optimizer, open_checkpoint, save_checkpoint
+from wamcore.train.config import RunConfig, TrainSpec
+
+_STEP_DIR = re.compile(r"^step-(\d{8})$")
+
+
+class StepNoise:
+    """Per-step randomness for the global batch; each rank takes its own rows."""
+
+    def __init__(self, seed: int, step: int, global_batch: int, rank: int, local_batch: int, device: torch.device):
+        self.gen = torch.Generator(device="cpu").manual_seed((seed * 1_000_003 + step) % (2**63))
+        self.global_batch, self.rank, self.local_batch, self.device = global_batch, rank, local_batch, device
+
+    def _rows(self, full: torch.Tensor) -> torch.Tensor:
+        lo = self.rank * self.local_batch
+        return full[lo : lo + self.local_batch].to(self.device)
+
+    def normal(self, *shape: int) -> torch.Tensor:
+        return self._rows(torch.randn((self.global_batch, *shape), generator=self.gen))
+
+    def uniform(self, *shape: int) -> torch.Tensor:
+        return self._rows(torch.rand((self.global_batch, *shape), generator=self.gen))
+
+
+class StageRunner(Protocol):
+    kind: str
+
+    def build(self, run: RunConfig, spec: TrainSpec) -> nn.Module: ...
+
+    def datasets(self, run: RunConfig) -> tuple[Any, Any]: ...
+
+    def optimizer_groups(self, model: nn.Module, spec: TrainSpec) -> list[dict]: ...
+
+    def losses(self, model: nn.Module, batch: dict, noise: StepNoise) -> dict[str, torch.Tensor]: ...
+
+    def normalization(self, model: nn.Module) -> dict | None: ...
+
+
+class _LossModule(nn.Module):
+    """What DDP wraps: forward = the stage's losses, so gradient hooks fire on backward."""
+
+    def __init__(self, model: nn.Module, runner: StageRunner):
+        super().__init__()
+        self.model = model
+        self._runner = runner
+
+    def forward(self, batch: dict, noise: StepNoise) -> dict[str, torch.Tensor]:
+        return self._runner.losses(self.model, batch, noise)
+
+
+def batch_indices(step: int, dataset_len: int, global_batch: int, seed: int) -> list[int]:
+    """The global batch of ``step``: consecutive slices of per-epoch permutations."""
+    out: list[int] = []
+    start = step * global_batch
+    while len(out) < global_batch:
+        epoch, pos = divmod(start + len(out), dataset_len)
+        perm = torch.randperm(dataset_len, generator=torch.Generator().manual_seed(seed * 7919 + epoch))
+        take = min(global_batch - len(out), dataset_len - pos)
+        out.extend(perm[pos : pos + take].tolist())
+    return out
+
+
+def learning_rate_factor(step: int, spec: TrainSpec) -> float:
+    o = spec.optim
+    if o.warmup_steps and step < o.warmup_steps:
+        return (step + 1) / o.warmup_steps
+    if o.schedule == "cosine":
+        span = max(spec.steps - o.warmup_steps, 1)
+        return 0.5 * (1 + math.cos(math.pi * min(step - o.warmup_steps, span) / span))
+    return 1.0
+
+
+def checkpoints(run_dir: Path) -> list[Path]:
+    root = run_dir / "checkpoints"
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and _STEP_DIR.match(p.name))
+
+
+def _truncate_metrics(path: Path, upto_step: int) -> None:
+    """Drop log lines of steps after the checkpoint we resume from (they are redone)."""
+    if not path.is_file():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= upto_step]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    final_checkpoint: Path
+    last_metrics: dict
+
+
+def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None, progress: bool = True,
+          on_step: Callable[[int, dict], None] | None = None) -> TrainResult:
+    """Train ``runner``'s stage to ``spec.steps`` (resuming from the newest checkpoint in the
+    run folder). ``stop_after`` ends the process early after that many steps of this call,
+    as an interruption would, having checkpointed only on the regular schedule."""
+    spec = run.stage(runner.kind)
+    info = D.init_distributed(spec.device)
+    if spec.batch_size % info.world_size:
+        raise ValueError(f"{runner.kind}.batch_size={spec.batch_size} is not divisible by the "
+                         f"{info.world_size} ranks")
+    local_batch = spec.batch_size // info.world_size
+    run_dir = Path(spec.output_dir)
+    torch.manual_seed(spec.seed)
+    model = runner.build(run, spec).to(info.device)
+    train_ds, _ = runner.datasets(run)
+    groups = runner.optimizer_groups(model, spec)
+    names = {id(p): n for n, p in model.named_parameters()}
+    index_names = {}
+    i = 0
+    for g in groups:
+        for p in g["params"]:
+            index_names[i] = names[id(p)]
+            i += 1
+    opt = torch.optim.AdamW(groups, betas=spec.optim.betas, weight_decay=spec.optim.weight_decay)
+    for g in opt.param_groups:
+        g["base_lr"] = g["lr"]
+    trainable = [p for g in groups for p in g["params"]]
+
+    start = 0
+    existing = checkpoints(run_dir)
+    if existing:
+        ckpt = open_checkpoint(existing[-1], kind=runner.kind)
+        load_into(model, ckpt.weights(), existing[-1] / "model.safetensors")
+        load_optimizer(opt, existing[-1], index_names)
+        start = ckpt.step
+    if info.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(run_dir / "run_config.json", run.model_dump(mode="json"))
+        atomic_write_json(run_dir / "versions.json", library_versions())
+        _truncate_metrics(run_dir / "metrics.jsonl", start)
+    D.barrier(info)
+
+    wrapped: nn.Module = _LossModule(model, runner)
+    if info.enabled:
+        wrapped = DistributedDataParallel(wrapped, device_ids=[info.device.index] if info.device.type == "cuda" else None)
+    use_bf16 = spec.autocast == "bf16" or (spec.autocast == "auto" and info.device.type == "cuda")
+    metrics_path = run_dir / "metrics.jsonl"
+    bar = tqdm(total=spec.steps, initial=start, desc=f"{runner.kind}", disable=not (progress and info.is_main),
+               dynamic_ncols=True)
+    last: dict = {}
+    done_here = 0
+    model.train()
+    t0 = time.perf_counter()
+    for step in range(start, spec.steps):
+        idx = batch_indices(step, len(train_ds), spec.batch_size, spec.seed)
+        local = idx[info.rank * local_batch : (info.rank + 1) * local_batch]
+        batch = collate([train_ds[j] for j in local])
+        noise = StepNoise(spec.seed, step, spec.batch_size, info.rank, local_batch, info.device)
+        factor = learning_rate_factor(step, spec)
+        for g in opt.param_groups:
+            g["lr"] = g["base_lr"] * factor
+        with torch.autocast(device_type=info.device.type, dtype=torch.bfloat16, enabled=use_bf16):
+            losses = wrapped(batch, noise)
+        losses["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(trainable, spec.optim.grad_clip)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        done = step + 1
+        row = {k: D.mean_across_ranks(float(v.detach()), info) for k, v in losses.items()}
+        row.update(step=done, grad_norm=float(grad_norm), lr=opt.param_groups[0]["lr"],
+                   seconds=round(time.perf_counter() - t0, 3))
+        last = row
+        if info.is_main:
+            if done % spec.log_every == 0 or done == spec.steps or done == start + 1:
+                from wamcore.io import append_jsonl
+
+                append_jsonl(metrics_path, row)
+            bar.update(1)
+            bar.set_postfix(loss=f"{row['loss']:.4f}")
+        if on_step is not None:
+            on_step(done, row)
+        if done % spec.checkpoint_every == 0 or done == spec.steps:
+            if info.is_main:
+                _save(run, runner, model, opt, index_names, done, run_dir, spec)
+            D.barrier(info)
+        done_here += 1
+        if stop_after is not None and done_here >= stop_after:
+            break
+    bar.close()
+    final = checkpoints(run_dir)
+    D.shutdown(info)
+    return TrainResult(run_dir, final[-1] if final else run_dir, last)
+
+
+def _save(run: RunConfig, runner: StageRunner, model: nn.Module, opt, names, step: int, run_dir: Path,
+          spec: TrainSpec) -> Path:
+    path = run_dir / "checkpoints" / f"step-{step:08d}"
+    configs = {"policy": run.policy.model_dump(mode="json"), "data": run.data.model_dump(mode="json"),
+               "train": spec.model_dump(mode="json")}
+    save_checkpoint(path, kind=runner.kind, step=step, model=model, configs=configs,
+                    normalization=runner.normalization(model), optimizer=opt, param_names=names)
+    for old in checkpoints(run_dir)[: -spec.keep_checkpoints]:
+        shutil.rmtree(old, ignore_errors=True)
+    return path

@@ -1,0 +1,241 @@
+"""Stage 1 (latent world model) and stage 2 (policy): what each trains, on what data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from wamcore.action import flow
+from wamcore.adapter import MAIN_VIEW
+from wamcore.data.lerobot import DatasetError, LeRobotDataset
+from wamcore.data.normalize import Normalizer, check_stats_match
+from wamcore.data.windows import ChunkWindowDataset, FramePairDataset, WindowConfig
+from wamcore.policy.config import PolicyConfig
+from wamcore.policy.model import Stage2Batch, WorldActionPolicy
+from wamcore.specs import SpecError
+from wamcore.train.checkpoint import CheckpointError, load_into, open_checkpoint
+from wamcore.train.config import RunConfig, TrainSpec
+from wamcore.train.loop import StepNoise
+from wamcore.vision.cache import FeatureCache
+from wamcore.vision.encoder import FrozenDINOv3, encoder_fingerprint
+from wamcore.world.model import LatentWorldModel, stage1_loss
+
+
+def open_dataset(run: RunConfig) -> LeRobotDataset:
+    return LeRobotDataset(run.data.dataset)
+
+
+def check_data_fits(policy: PolicyConfig, ds: LeRobotDataset) -> None:
+    """A config whose horizon, dimensions or rate contradict the data is an error naming both."""
+    info = Path(ds.root) / "meta" / "info.json"
+    a = policy.action
+    for key, want, field in ((a.action_key, a.action_dim, "action.action_dim"), (a.state_key, a.state_dim, "action.state_dim")):
+        if key not in ds.features:
+            raise DatasetError(f"{info}: feature {key!r} (policy {field.split('.')[0]}.{'action_key' if key == a.action_key else 'state_key'}) "
+                               f"is not in the dataset")
+        shape = tuple(ds.features[key]["shape"])
+        if want and shape != (want,):
+            raise DatasetError(f"{info}: features.{key}.shape is {list(shape)} but the policy config has {field}={want}")
+    if abs(float(ds.fps) - a.control_rate_hz) > 1e-6:
+        raise DatasetError(f"{info}: fps is {ds.fps} but the policy config has action.control_rate_hz={a.control_rate_hz}")
+    for view, key in policy.views.items():
+        if view == MAIN_VIEW and key not in ds.camera_keys:
+            raise DatasetError(f"{info}: camera {key!r} (policy views.main) is not in the dataset {ds.camera_keys}")
+    longest = int(max(ds.episode_lengths))
+    if longest < 2:
+        raise DatasetError(f"{info}: every episode has fewer than 2 frames")
+
+
+def split_episodes(ds: LeRobotDataset, val: int) -> tuple[list[int], list[int]]:
+    n = ds.num_episodes
+    if val >= n:
+        raise SpecError(f"data.val_episodes={val} leaves no training episode (the dataset has {n})")
+    ids = list(range(n))
+    return ids[: n - val], ids[n - val:]
+
+
+def dataset_normalizer(policy: PolicyConfig, ds: LeRobotDataset) -> Normalizer:
+    stats = ds.stats
+    keys = [policy.action.action_key] + ([policy.action.state_key] if policy.action.state_dim else [])
+    check_stats_match({k: stats[k] for k in keys}, ds.features)
+    return Normalizer(policy.action.normalization, {k: stats[k] for k in keys})
+
+
+# --------------------------------------------------------------------------- stage 1
+
+
+class Stage1Model(nn.Module):
+    """Frozen DINOv3 + the latent world model (teacher, decoder, state head)."""
+
+    def __init__(self, policy: PolicyConfig):
+        super().__init__()
+        self.encoder = FrozenDINOv3(policy.vision)
+        if (self.encoder.num_tokens, self.encoder.feature_dim) != (policy.world.num_tokens, policy.world.feature_dim):
+            raise SpecError(f"the vision encoder gives {self.encoder.num_tokens} tokens of {self.encoder.feature_dim}, "
+                            f"world.num_tokens={policy.world.num_tokens}, world.feature_dim={policy.world.feature_dim}")
+        self.world = LatentWorldModel(policy.world)
+        self.normalizer: Normalizer | None = None
+        self.cache: FeatureCache | None = None
+
+    def features(self, images: torch.Tensor, episodes: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        if self.cache is None:
+            return self.encoder(images)
+        out = []
+        for img, ep, fr in zip(images, episodes.tolist(), frames.tolist()):
+            hit = self.cache.get(ep, [fr])
+            if hit is None:
+                hit = self.encoder(img[None])
+                self.cache.put(ep, [fr], hit)
+            out.append(hit.to(img.device))
+        return torch.cat(out)
+
+    def posterior_and_prediction(self, batch: dict, eps: torch.Tensor | None):
+        dev = self.encoder.mean.device
+        ep, fr = batch["episode_index"], batch["frame_index"]
+        h_t = self.features(batch["images"][MAIN_VIEW].to(dev), ep, fr)
+        h_f = self.features(batch["future_images"][MAIN_VIEW].to(dev), ep, fr + batch["delta"])
+        post = self.world.teacher(h_t, h_f)
+        z = post.mu if eps is None else post.mu + torch.exp(0.5 * post.logvar) * eps
+        return h_t, h_f, post, z, self.world.decoder(h_t, z)
+
+
+class Stage1Runner:
+    kind = "stage1"
+
+    def __init__(self):
+        self._datasets: tuple[Any, Any] | None = None
+
+    def build(self, run: RunConfig, spec: TrainSpec) -> nn.Module:
+        model = Stage1Model(run.policy)
+        ds = open_dataset(run)
+        check_data_fits(run.policy, ds)
+        model.normalizer = dataset_normalizer(run.policy, ds)
+        if run.data.feature_cache:
+            model.cache = FeatureCache(run.data.feature_cache, dataset_id=str(Path(run.data.dataset).resolve()),
+                                       fingerprint=encoder_fingerprint(model.encoder))
+        train_eps, val_eps = split_episodes(ds, run.data.val_episodes)
+        views = {MAIN_VIEW: run.policy.views[MAIN_VIEW]}
+        make = lambda eps: FramePairDataset(ds, run.data.delta, views=views, image_size=run.data.image_size,  # noqa: E731
+                                            action_key=run.policy.action.action_key,
+                                            state_key=run.policy.action.state_key, episodes=eps)
+        self._datasets = (_WithDelta(make(train_eps), run.data.delta),
+                          _WithDelta(make(val_eps), run.data.delta) if val_eps else None)
+        return model
+
+    def datasets(self, run: RunConfig):
+        assert self._datasets is not None, "build() first"
+        return self._datasets
+
+    def optimizer_groups(self, model: Stage1Model, spec: TrainSpec) -> list[dict]:
+        params = [p for p in model.world.parameters() if p.requires_grad]
+        return [{"name": "world", "params": params, "lr": spec.optim.lr_world}]
+
+    def losses(self, model: Stage1Model, batch: dict, noise: StepNoise) -> dict[str, torch.Tensor]:
+        eps = noise.normal(model.world.spec.latent_dim)
+        _, h_f, post, z, pred = model.posterior_and_prediction(batch, eps)
+        dev = pred.device
+        pred_ds = delta = mask = None
+        if model.world.state_head is not None:
+            s_t = batch["state"].to(dev)
+            delta = batch["delta_state"].to(dev)
+            mask = torch.ones_like(delta, dtype=torch.bool)
+            pred_ds = model.world.state_head(s_t, z)
+        parts = stage1_loss(pred, h_f, pred_ds, delta, mask, post.mu, post.logvar, model.world.spec)
+        return {"loss": parts["total"], "future": parts["future"], "state": parts["state"], "kl": parts["kl"]}
+
+    def normalization(self, model: Stage1Model) -> dict | None:
+        return model.normalizer.to_json() if model.normalizer is not None else None
+
+
+class _WithDelta(torch.utils.data.Dataset):
+    """Adds Delta to each stage-1 sample (the cache key of the future frame)."""
+
+    def __init__(self, inner: FramePairDataset, delta: int):
+        self.inner, self.delta = inner, delta
+
+    def __len__(self) -> int:
+        return len(self.inner)
+
+    def __getitem__(self, i: int) -> dict:
+        return {**self.inner[i], "delta": self.delta}
+
+
+# --------------------------------------------------------------------------- stage 2
+
+
+def load_stage1_world(policy: WorldActionPolicy, path: str | Path) -> None:
+    """Start the policy's world model (and check its encoder) from a stage-1 checkpoint."""
+    ckpt = open_checkpoint(path, kind="stage1")
+    src = ckpt.policy_config
+    for field in ("vision", "world"):
+        mine = getattr(policy.config, field).model_dump(mode="json")
+        if src.get(field) != mine:
+            diff = sorted(k for k in set(mine) | set(src.get(field, {})) if mine.get(k) != src.get(field, {}).get(k))
+            raise CheckpointError(f"{ckpt.path / 'config.json'}: policy.{field} differs from this config in {diff}")
+    tensors = ckpt.weights()
+    load_into(policy.world, tensors, ckpt.path / "model.safetensors", prefix="world.")
+    enc = {k: v for k, v in tensors.items() if k.startswith("encoder.")}
+    own = policy.encoder.state_dict()
+    for k, v in own.items():
+        if not torch.equal(enc.get("encoder." + k, torch.empty(0)), v):
+            raise CheckpointError(f"{ckpt.path / 'model.safetensors'}: frozen encoder weight {'encoder.' + k!r} differs "
+                                  "from this policy's vision encoder")
+
+
+class Stage2Runner:
+    kind = "stage2"
+
+    def __init__(self):
+        self._datasets: tuple[Any, Any] | None = None
+        self.param_counts: dict | None = None
+
+    def build(self, run: RunConfig, spec: TrainSpec) -> nn.Module:
+        policy = WorldActionPolicy(run.policy)
+        if spec.init_from:
+            load_stage1_world(policy, spec.init_from)
+        self.param_counts = policy.apply_freeze()
+        ds = open_dataset(run)
+        check_data_fits(run.policy, ds)
+        policy.normalizer = dataset_normalizer(run.policy, ds)
+        views = {v: k for v, k in run.policy.views.items() if k in ds.camera_keys}
+        a = run.policy.action
+        window = WindowConfig(horizon=a.horizon, delta=run.data.delta, views=views, image_size=run.data.image_size,
+                              action_key=a.action_key, state_key=a.state_key, normalize_state=a.state_dim > 0)
+        train_eps, val_eps = split_episodes(ds, run.data.val_episodes)
+        make = lambda eps: ChunkWindowDataset(ds, window, normalizer=policy.normalizer, episodes=eps)  # noqa: E731
+        self._datasets = (make(train_eps), make(val_eps) if val_eps else None)
+        return policy
+
+    def datasets(self, run: RunConfig):
+        assert self._datasets is not None, "build() first"
+        return self._datasets
+
+    def optimizer_groups(self, model: WorldActionPolicy, spec: TrainSpec) -> list[dict]:
+        o = spec.optim
+        lrs = {"adapter": o.lr_backbone, "expert": o.lr_expert, "world": o.lr_world, "mapper": o.lr_mapper}
+        groups: dict[str, list] = {k: [] for k in lrs}
+        for name, p in model.named_parameters():
+            if p.requires_grad:
+                top = name.split(".", 1)[0]
+                if top not in groups:
+                    raise SpecError(f"trainable parameter {name!r} belongs to no optimiser group")
+                groups[top].append(p)
+        return [{"name": k, "params": v, "lr": lrs[k]} for k, v in groups.items() if v]
+
+    def losses(self, model: WorldActionPolicy, batch: dict, noise: StepNoise) -> dict[str, torch.Tensor]:
+        dev = next(model.expert.parameters()).device
+        s2 = Stage2Batch.from_collated(batch, dev)
+        e = model.config.expert
+        n = model.config.loss.num_noise_samples
+        b = s2.actions.shape[0]
+        a0 = noise.normal(n, e.horizon, e.action_dim).reshape(b * n, e.horizon, e.action_dim)
+        times = flow.sample_time(noise.global_batch * n, e.noise_at, e.time_sampling, e.time_beta_alpha,
+                                 e.time_beta_beta, generator=noise.gen)
+        t = times.view(noise.global_batch, n)[noise.rank * b : (noise.rank + 1) * b].reshape(-1).to(dev)
+        return model.stage2_losses(s2, noise=a0, time=t)
+
+    def normalization(self, model: WorldActionPolicy) -> dict | None:
+        return model.normalizer.to_json()
