@@ -28,7 +28,7 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv --system-site-packages .venv
 fi
 pkgs=(-e . -e adapters/qwen3vl -e adapters/qwen35 -e adapters/minicpmv)
-for ex in examples/*/pyproject.toml; do
+for ex in examples/wamcore-*/pyproject.toml; do  # the plugin template is a skeleton: not installed
   [ -f "$ex" ] && pkgs+=(-e "$(dirname "$ex")")
 done
 echo "[setup] installing wamcore and adapters into .venv"

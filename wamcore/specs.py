@@ -211,6 +211,8 @@ class BackboneSpec(StrictModel):
 
     Exactly one of ``model`` (hub id or local folder, loaded with ``from_pretrained``) and
     ``preset`` (``tiny``: the real classes at test sizes with random weights) is set.
+    ``weights="random"`` builds ``model``'s architecture from its config alone, with random
+    weights and a byte-level tokenizer (benchmarks and parameter accounting at real sizes).
     """
 
     adapter: str = Field(min_length=1)
@@ -218,6 +220,7 @@ class BackboneSpec(StrictModel):
     revision: str | None = None
     preset: Literal["tiny"] | None = None
     preset_hidden_size: PositiveInt | None = None
+    weights: Literal["pretrained", "random"] = "pretrained"
     seed: int = 0
     dtype: DType = "float32"
     attn_implementation: Literal["eager", "sdpa", "flash_attention_2"] = "sdpa"
@@ -233,6 +236,8 @@ class BackboneSpec(StrictModel):
             raise ValueError("set exactly one of backbone.model (hub id or folder) and backbone.preset")
         if self.preset_hidden_size is not None and self.preset is None:
             raise ValueError("backbone.preset_hidden_size only applies to a preset")
+        if self.weights == "random" and self.model is None:
+            raise ValueError("backbone.weights='random' needs backbone.model (the folder or id whose config to build)")
         return self
 
     @property

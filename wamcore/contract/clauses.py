@@ -430,7 +430,7 @@ def check_training_smoke(subject: ContractSubject, examples: int) -> dict[str, A
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     adapter.eval()
     if not all(map(lambda v: v == v and abs(v) != float("inf"), losses)):
         raise _violate("training_smoke", f"non-finite loss during training: {losses}")

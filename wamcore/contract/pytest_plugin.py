@@ -91,6 +91,8 @@ def contract_record():
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    if _subjects:  # also under -q, which hides the report header
+        terminalreporter.write_line(f"wamcore contract: checked adapter(s) {', '.join(sorted(_subjects))}")
     if not _measurements:
         return
     terminalreporter.section("wamcore contract measurements")

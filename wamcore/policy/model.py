@@ -161,9 +161,9 @@ class WorldActionPolicy(nn.Module):
             h_future = self.encoder(batch.future_image)
             z_star = self.world.teacher(h_t, h_future).mu  # frozen teacher: its mean is the target
         h_hat = self.world.decoder(h_t, z_hat)
+        # per-sample means averaged over the batch, so N ranks average to the global batch
         valid = batch.future_valid.float()
-        per_sample = (h_hat - h_future).pow(2).mean(dim=(1, 2))
-        subgoal = (per_sample * valid).sum() / valid.sum().clamp_min(1.0)
+        subgoal = ((h_hat - h_future).pow(2).mean(dim=(1, 2)) * valid).mean()
         distill = (z_hat - z_star).pow(2).sum(-1).mean()
         # Detaching keeps the flow loss from shaping the subgoal: only L_subgoal and
         # L_distill train the mapper and decoder through h_hat.

@@ -32,21 +32,20 @@ def check_data_fits(policy: PolicyConfig, ds: LeRobotDataset) -> None:
     """A config whose horizon, dimensions or rate contradict the data is an error naming both."""
     info = Path(ds.root) / "meta" / "info.json"
     a = policy.action
-    for key, want, field in ((a.action_key, a.action_dim, "action.action_dim"), (a.state_key, a.state_dim, "action.state_dim")):
+    wanted = [(a.action_key, a.action_dim, "action.action_dim")]
+    if a.state_dim:
+        wanted.append((a.state_key, a.state_dim, "action.state_dim"))
+    for key, want, field in wanted:
         if key not in ds.features:
-            raise DatasetError(f"{info}: feature {key!r} (policy {field.split('.')[0]}.{'action_key' if key == a.action_key else 'state_key'}) "
-                               f"is not in the dataset")
+            raise DatasetError(f"{info}: the dataset has no feature {key!r} (needed for {field}={want})")
         shape = tuple(ds.features[key]["shape"])
-        if want and shape != (want,):
+        if shape != (want,):
             raise DatasetError(f"{info}: features.{key}.shape is {list(shape)} but the policy config has {field}={want}")
     if abs(float(ds.fps) - a.control_rate_hz) > 1e-6:
         raise DatasetError(f"{info}: fps is {ds.fps} but the policy config has action.control_rate_hz={a.control_rate_hz}")
-    for view, key in policy.views.items():
-        if view == MAIN_VIEW and key not in ds.camera_keys:
-            raise DatasetError(f"{info}: camera {key!r} (policy views.main) is not in the dataset {ds.camera_keys}")
-    longest = int(max(ds.episode_lengths))
-    if longest < 2:
-        raise DatasetError(f"{info}: every episode has fewer than 2 frames")
+    main = policy.views[MAIN_VIEW]
+    if main not in ds.camera_keys:
+        raise DatasetError(f"{info}: camera {main!r} (policy views.main) is not in the dataset {ds.camera_keys}")
 
 
 def split_episodes(ds: LeRobotDataset, val: int) -> tuple[list[int], list[int]]:

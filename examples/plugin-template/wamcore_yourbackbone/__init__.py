@@ -1,0 +1,1 @@
+"""wamcore backbone adapter plugin: yourbackbone."""

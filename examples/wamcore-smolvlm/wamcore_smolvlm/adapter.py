@@ -1,0 +1,264 @@
+"""SmolVLM (transformers ``smolvlm``: SigLIP vision tower, pixel-shuffle connector, Llama
+text tower) behind the wamcore adapter interface.
+
+How its conventions differ from the Qwen family, and what the adapter does about it:
+
+* images are batch-major: ``pixel_values`` is (B, max_images, 3, S, S) plus a
+  ``pixel_attention_mask``; a sample with fewer images (a masked wrist view) gets all-zero
+  padding slots, which the model drops. There is no image grid: every image becomes a
+  fixed ``(S / (patch * scale_factor))**2`` tokens.
+* the prompt is ``<|im_start|>User:`` + per image ``<fake_token_around_image><global-img>
+  <image>*n<fake_token_around_image>`` + instruction + ``<end_of_utterance>\\nAssistant:``;
+* the text tower uses plain 1-D RoPE; given only ``inputs_embeds`` it numbers positions
+  0..L-1 including the left padding. RoPE is relative, so the states barely change, but
+  the adapter passes ``position_ids`` counted from each row's first real token, as
+  ``generate`` does, so a row's positions never depend on its batch's padding;
+* the forward takes ``inputs_embeds`` or ``input_ids``, never both, and then finds image
+  positions by comparing rows to the ``<image>`` embedding (checked before each forward).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from wamcore.adapter import (
+    MAIN_VIEW,
+    WRIST_VIEW,
+    BackboneAdapter,
+    CanonicalBatch,
+    PreparedInputs,
+    images_for_sample,
+    left_pad,
+    torch_dtype,
+)
+from wamcore.specs import BackboneSpec, SpecError
+
+#: tokenizer attribute -> SmolVLM's default text for it (as the SmolVLM processor resolves them)
+MARKUP = {
+    "image_token": "<image>",
+    "fake_image_token": "<fake_token_around_image>",
+    "global_image_token": "<global-img>",
+    "end_of_utterance_token": "<end_of_utterance>",
+}
+IM_START = "<|im_start|>"
+
+#: freeze groups: parameter-name patterns relative to the adapter
+GROUPS = {
+    "vision_tower": ["backbone.vision_model.*"],
+    "connector": ["backbone.connector.*"],
+    "token_embeddings": ["backbone.text_model.embed_tokens.*"],
+    "language_model": ["backbone.text_model.layers.*", "backbone.text_model.norm.*"],
+}
+
+
+class SmolVLMAdapter(BackboneAdapter):
+    name = "smolvlm"
+    backbone_class = "SmolVLMModel"
+    default_model = "HuggingFaceTB/SmolVLM-256M-Instruct"
+    default_hidden_size = 576
+    supported_views = (MAIN_VIEW, WRIST_VIEW)
+
+    # ------------------------------------------------------------------ build
+
+    def build_backbone(self, spec: BackboneSpec) -> nn.Module:
+        dtype = torch_dtype(spec.dtype)
+        if spec.preset == "tiny":
+            from wamcore_smolvlm.tiny import build_tiny_model, tiny_image_processor, tiny_tokenizer
+
+            model = build_tiny_model(spec.preset_hidden_size or 32, spec.seed, spec.attn_implementation).to(dtype)
+            self.tokenizer = tiny_tokenizer()
+            self.image_processor = tiny_image_processor()
+        elif spec.preset is not None:
+            raise SpecError(f"backbone.preset={spec.preset!r}: the smolvlm adapter knows only 'tiny'")
+        else:
+            model = self._load_pretrained(spec, dtype)
+        self.tokenizer.padding_side = "left"
+        if model.text_model.config is not model.config.text_config:
+            raise RuntimeError("smolvlm: the text tower's config is not config.text_config (truncation would desync)")
+        self._markup = self._resolve_markup(model, spec)
+        self._tokens_per_image = self._check_image_size(model, spec)
+        return model
+
+    def _load_pretrained(self, spec: BackboneSpec, dtype: torch.dtype) -> nn.Module:
+        from transformers import AutoConfig, AutoTokenizer, SmolVLMModel
+        from transformers.models.smolvlm.image_processing_pil_smolvlm import SmolVLMImageProcessorPil
+
+        common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
+        config = AutoConfig.from_pretrained(spec.model, **common)
+        if config.model_type != "smolvlm":
+            raise SpecError(
+                f"backbone.model={spec.model!r} is a {config.model_type!r} model; the smolvlm adapter expects "
+                f"model_type 'smolvlm'"
+            )
+        # a ForConditionalGeneration checkpoint loads into the base model (lm_head is dropped)
+        model = SmolVLMModel.from_pretrained(
+            spec.model, config=config, dtype=dtype, attn_implementation=spec.attn_implementation, **common
+        )
+        self.tokenizer = AutoTokenizer.from_pretrained(spec.model, **common)
+        # the PIL image processor: the default one needs torchvision
+        self.image_processor = SmolVLMImageProcessorPil.from_pretrained(spec.model, revision=spec.revision)
+        return model
+
+    def _resolve_markup(self, model: nn.Module, spec: BackboneSpec) -> dict[str, int]:
+        tok = self.tokenizer
+        ids: dict[str, int] = {}
+        for attr, default in {**MARKUP, "im_start": IM_START}.items():
+            text = getattr(tok, attr, None) or default
+            tid = tok.convert_tokens_to_ids(text)
+            if tid is None or tid == tok.unk_token_id or tok.convert_ids_to_tokens(tid) != text:
+                raise SpecError(f"{spec.source}: the tokenizer has no {text!r} token, which the SmolVLM prompt needs")
+            ids[attr] = int(tid)
+        if model.config.image_token_id != ids["image_token"]:
+            raise SpecError(
+                f"{spec.source}: config image_token_id={model.config.image_token_id} but the tokenizer's "
+                f"image token has id {ids['image_token']}"
+            )
+        pad = tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
+        if pad is None:
+            raise SpecError(f"{spec.source}: the tokenizer has neither a pad nor an eos token to left-pad with")
+        ids["pad"] = int(pad)
+        return ids
+
+    def _check_image_size(self, model: nn.Module, spec: BackboneSpec) -> int:
+        """Tokens per image for ``spec.image_size``; the image must tile into whole
+        pixel-shuffle cells and fit the vision tower's position table."""
+        vc = model.config.vision_config
+        cell = vc.patch_size * model.config.scale_factor
+        if spec.image_size % cell or spec.image_size > vc.image_size:
+            raise SpecError(
+                f"backbone.image_size={spec.image_size} must be a multiple of patch_size*scale_factor={cell} "
+                f"and at most the vision tower's image_size {vc.image_size}"
+            )
+        return (spec.image_size // cell) ** 2
+
+    # ------------------------------------------------------------------ vocabulary
+
+    def register_placeholders(self) -> tuple[int, int]:
+        from transformers import AddedToken
+
+        emb = self.backbone.get_input_embeddings()
+        self._original_vocab_size = int(emb.weight.shape[0])
+        tokens = [self.latent_action_token, self.flow_token]
+        self.tokenizer.add_tokens([AddedToken(t, special=True, normalized=False) for t in tokens], special_tokens=True)
+        la, fl = (int(self.tokenizer.convert_tokens_to_ids(t)) for t in tokens)
+        if max(la, fl) >= self._original_vocab_size:
+            # no unused rows: grow the table; resize copies every original row unchanged
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.spec.seed + 2)
+                self.backbone.resize_token_embeddings(len(self.tokenizer), mean_resizing=False)
+        return la, fl
+
+    def original_vocab_size(self) -> int:
+        return self._original_vocab_size
+
+    # ------------------------------------------------------------------ inputs
+
+    @property
+    def device(self) -> torch.device:
+        return self.backbone.get_input_embeddings().weight.device
+
+    def _text_ids(self, text: str) -> list[int]:
+        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def _instruction_ids(self, text: str) -> list[int]:
+        # user text never becomes markup: an "<image>" typed in an instruction stays text
+        ids = self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"]
+        return list(ids)[: self.spec.max_instruction_tokens]
+
+    def _query_ids(self) -> list[int]:
+        la = [self.latent_action_token_id] * self.layout.num_latent_action
+        fl = [self.flow_token_id] * self.layout.num_flow
+        return la + fl if self.layout.order == "latent_action_first" else fl + la
+
+    def _image_block(self) -> list[int]:
+        m = self._markup
+        fake = m["fake_image_token"]
+        return [fake, m["global_image_token"], *([m["image_token"]] * self._tokens_per_image), fake]
+
+    def prepare(self, batch: CanonicalBatch) -> PreparedInputs:
+        per_sample = [images_for_sample(batch, i, self.supported_views) for i in range(batch.batch_size)]
+        size = self.spec.image_size
+        # one global image per view, no tiling; the processor pads samples with fewer images
+        # with all-zero slots (pixel_attention_mask 0) that the model drops
+        pixels = self.image_processor(
+            images=[[np.ascontiguousarray(img.detach().cpu().numpy()) for _, img in sample] for sample in per_sample],
+            do_resize=False,
+            do_image_splitting=False,
+            max_image_size={"longest_edge": size},
+            input_data_format="channels_last",
+            return_tensors="pt",
+        )
+        user = [self._markup["im_start"], *self._text_ids("User:")]
+        tail = [self._markup["end_of_utterance_token"], *self._text_ids("\nAssistant:"), *self._query_ids()]
+        rows = []
+        for i, sample in enumerate(per_sample):
+            images = [t for _ in sample for t in self._image_block()]
+            rows.append(user + images + self._instruction_ids(batch.instructions[i]) + tail)
+        input_ids, attention_mask = left_pad(rows, self._markup["pad"])
+        # positions counted from each row's first real token, as generate() numbers them
+        position_ids = (attention_mask.cumsum(-1) - 1).clamp(min=0)
+        dev = self.device
+        return PreparedInputs(
+            input_ids=input_ids.to(dev),
+            attention_mask=attention_mask.to(dev),
+            model_kwargs={
+                "pixel_values": pixels["pixel_values"].to(dev, torch_dtype(self.spec.dtype)),
+                "pixel_attention_mask": pixels["pixel_attention_mask"].to(dev, torch.bool),
+                "position_ids": position_ids.to(dev),
+            },
+        )
+
+    def embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
+        return self.backbone.get_input_embeddings()(input_ids.to(self.device))
+
+    def run_backbone(self, prepared: PreparedInputs, inputs_embeds: torch.Tensor) -> torch.Tensor:
+        ids = prepared.input_ids.to(self.device)
+        self._check_image_rows(ids, inputs_embeds)
+        out = self.backbone(
+            inputs_embeds=inputs_embeds,
+            attention_mask=prepared.attention_mask.to(self.device),
+            use_cache=False,
+            **prepared.model_kwargs,
+        )
+        return out.last_hidden_state
+
+    def _check_image_rows(self, ids: torch.Tensor, embeds: torch.Tensor) -> None:
+        """The model finds image positions by comparing rows of ``inputs_embeds`` to the
+        ``<image>`` embedding; make sure that finds exactly the image tokens."""
+        image_id = self._markup["image_token"]
+        ref = self.backbone.get_input_embeddings().weight[image_id].to(embeds.dtype)
+        if not torch.equal((embeds == ref).all(-1), ids == image_id):
+            raise RuntimeError(
+                "smolvlm: rows of inputs_embeds equal to the <image> embedding do not match the image token "
+                "positions (another token shares that embedding row); image features would be misplaced"
+            )
+
+    # ------------------------------------------------------------------ structure
+
+    def backbone_groups(self) -> dict[str, list[str]]:
+        return {g: list(p) for g, p in GROUPS.items()}
+
+    def language_layers(self) -> nn.ModuleList:
+        return self.backbone.text_model.layers
+
+    def text_config(self) -> Any:
+        return self.backbone.text_model.config
+
+    def save_processor(self, folder: str) -> None:
+        """Tokenizer (with the placeholders) and image processor files, each file replaced whole."""
+        os.makedirs(folder, exist_ok=True)
+        tmp = tempfile.mkdtemp(prefix=".tmp-processor-", dir=folder)
+        try:
+            self.tokenizer.save_pretrained(tmp)
+            self.image_processor.save_pretrained(tmp)
+            for name in os.listdir(tmp):
+                os.replace(os.path.join(tmp, name), os.path.join(folder, name))
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,105 @@
+"""A trained policy behind the evaluation protocol: observations in, env-space actions out.
+
+Normalisation is applied here and only here, with the statistics saved in the checkpoint,
+so a policy can never run with another dataset's statistics by accident. Noise is drawn
+per (episode, step) from a seed, so the same episode replays identically.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from wamcore.adapter import CanonicalBatch
+from wamcore.data.normalize import Normalizer
+from wamcore.policy.config import PolicyConfig
+from wamcore.policy.model import WorldActionPolicy
+from wamcore.protocol import ObservationBatch
+from wamcore.train.checkpoint import CheckpointError, load_into, open_checkpoint
+
+
+def episode_noise(seed: int, episode_id: str, step: int, shape: tuple[int, ...]) -> torch.Tensor:
+    digest = hashlib.sha256(f"{seed}|{episode_id}|{step}".encode()).digest()
+    gen = torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+    return torch.randn(shape, generator=gen)
+
+
+class LearnedPolicy:
+    """Implements :class:`wamcore.protocol.ActionChunkPolicy` for a :class:`WorldActionPolicy`."""
+
+    def __init__(self, policy: WorldActionPolicy, normalizer: Normalizer, device: str | torch.device = "cpu",
+                 seed: int = 0, fast: bool = True, source: str = ""):
+        self.policy = policy.to(device).eval()
+        self.normalizer = normalizer
+        self.device = torch.device(device)
+        self.seed, self.fast, self.source = seed, fast, source
+        a = policy.config.action
+        need = [a.action_key] + ([a.state_key] if a.state_dim else [])
+        missing = [k for k in need if k not in normalizer.stats]
+        if missing:
+            raise CheckpointError(f"{source or 'policy'}: normalisation statistics lack {missing}")
+
+    @property
+    def config(self) -> PolicyConfig:
+        return self.policy.config
+
+    def metadata(self) -> dict[str, Any]:
+        a = self.config.action
+        return {"name": self.config.name, "action_dim": a.action_dim, "horizon": a.horizon,
+                "state_dim": a.state_dim, "control_rate_hz": a.control_rate_hz, "views": sorted(self.config.views),
+                "backbone": self.config.backbone.adapter, "normalization": self.normalizer.mode,
+                "source": self.source}
+
+    def reset(self, episode_ids: list[str]) -> None:
+        """Stateless: each chunk depends on the observation and (episode, step) noise only."""
+
+    def canonical(self, obs: ObservationBatch) -> CanonicalBatch:
+        if "main" not in obs.images:
+            raise ValueError(f"observation has no 'main' image (got {sorted(obs.images)})")
+        images = {v: torch.from_numpy(np.ascontiguousarray(x)).to(self.device)
+                  for v, x in obs.images.items() if v in self.config.views and v in self.policy.adapter.supported_views}
+        return CanonicalBatch(list(obs.instructions), images)
+
+    def predict(self, obs: ObservationBatch) -> np.ndarray:
+        a = self.config.action
+        state = None
+        if a.state_dim:
+            s = np.asarray(obs.state, dtype=np.float32)
+            if s.shape != (obs.batch_size, a.state_dim):
+                raise ValueError(f"observation state has shape {s.shape}, the policy reads ({obs.batch_size}, {a.state_dim})")
+            state = torch.from_numpy(np.asarray(self.normalizer.normalize(a.state_key, s), dtype=np.float32)).to(self.device)
+        noise = torch.stack([episode_noise(self.seed, eid, int(st), (a.horizon, a.action_dim))
+                             for eid, st in zip(obs.episode_ids, obs.steps)]).to(self.device)
+        actions = self.policy.predict(self.canonical(obs), state, noise=noise, fast=self.fast)
+        out = self.normalizer.unnormalize(a.action_key, actions.float().cpu().numpy())
+        return np.asarray(out, dtype=np.float32)
+
+
+def load_training_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[WorldActionPolicy, Normalizer]:
+    """The full (training) policy from a stage-2 checkpoint folder, loaded strictly."""
+    ckpt = open_checkpoint(path, kind="stage2")
+    config = PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json"))
+    policy = WorldActionPolicy(config)
+    load_into(policy, ckpt.weights(), ckpt.path / "model.safetensors")
+    norm = ckpt.normalization()
+    if norm is None:
+        raise CheckpointError(f"{ckpt.path / 'normalization.json'}: missing")
+    normalizer = Normalizer.from_json(norm, source=str(ckpt.path / "normalization.json"))
+    policy.normalizer = normalizer
+    return policy.to(device).eval(), normalizer
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int = 0, fast: bool = True) -> LearnedPolicy:
+    """A policy for evaluation from a stage-2 checkpoint or a deploy export folder."""
+    path = Path(path)
+    if (path / "manifest.json").is_file():
+        from wamcore.export.loader import load_export
+
+        policy, normalizer = load_export(path, device=device)
+    else:
+        policy, normalizer = load_training_policy(path, device=device)
+    return LearnedPolicy(policy, normalizer, device=device, seed=seed, fast=fast, source=str(path))
