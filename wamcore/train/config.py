@@ -34,6 +34,7 @@ class OptimSpec(StrictModel):
     lr_mapper: PositiveFloat = 1e-4
     weight_decay: float = Field(default=0.01, ge=0)
     betas: tuple[float, float] = (0.9, 0.95)
+    eps: PositiveFloat = 1e-8
     grad_clip: PositiveFloat = 1.0
     warmup_steps: int = Field(default=0, ge=0)
     schedule: Literal["constant", "cosine"] = "constant"

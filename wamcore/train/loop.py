@@ -22,7 +22,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 from wamcore.data.windows import collate
-from wamcore.io import atomic_write_json, library_versions
+from wamcore.io import append_jsonl, atomic_write_json, library_versions
 from wamcore.train import distributed as D
 from wamcore.train.checkpoint import load_into, load_optimizer, open_checkpoint, save_checkpoint
 from wamcore.train.config import RunConfig, TrainSpec
@@ -116,6 +116,7 @@ class TrainResult:
     run_dir: Path
     final_checkpoint: Path
     last_metrics: dict
+    model: nn.Module
 
 
 def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None, progress: bool = True,
@@ -141,7 +142,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         for p in g["params"]:
             index_names[i] = names[id(p)]
             i += 1
-    opt = torch.optim.AdamW(groups, betas=spec.optim.betas, weight_decay=spec.optim.weight_decay)
+    opt = torch.optim.AdamW(groups, betas=spec.optim.betas, eps=spec.optim.eps, weight_decay=spec.optim.weight_decay)
     for g in opt.param_groups:
         g["base_lr"] = g["lr"]
     trainable = [p for g in groups for p in g["params"]]
@@ -192,8 +193,6 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         last = row
         if info.is_main:
             if done % spec.log_every == 0 or done == spec.steps or done == start + 1:
-                from wamcore.io import append_jsonl
-
                 append_jsonl(metrics_path, row)
             bar.update(1)
             bar.set_postfix(loss=f"{row['loss']:.4f}")
@@ -209,7 +208,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
     bar.close()
     final = checkpoints(run_dir)
     D.shutdown(info)
-    return TrainResult(run_dir, final[-1] if final else run_dir, last)
+    return TrainResult(run_dir, final[-1] if final else run_dir, last, model)
 
 
 def _save(run: RunConfig, runner: StageRunner, model: nn.Module, opt, names, step: int, run_dir: Path,

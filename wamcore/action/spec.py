@@ -1,0 +1,65 @@
+"""Spec of the flow-matching DiT action expert."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import NonNegativeInt, PositiveFloat, PositiveInt, model_validator
+
+from wamcore.specs import StrictModel
+
+
+class FlowExpertSpec(StrictModel):
+    """Sizes default to the paper's expert (hidden 1024, 16 layers, 16 heads, H = 50, 10 steps).
+
+    ``noise_at`` records the flow-time convention: ``t0`` (paper, LaWAM, GR00T) puts the
+    Gaussian at tau = 0 and the data at tau = 1; ``t1`` (openpi, LeRobot) the reverse.
+    ``time_sampling="beta"`` draws the noise level (distance from the data end) from
+    Beta(time_beta_alpha, time_beta_beta); openpi's (1.5, 1.0) favours noisy times.
+    ``condition_routing`` says what the cross-attention blocks read: ``alternate`` gives the
+    k-th cross-attention block the backbone context for even k and the visual tokens
+    [h_t, h_hat] for odd k; ``concat`` gives every one of them both streams, concatenated,
+    each with a stream-type embedding.
+    """
+
+    action_dim: PositiveInt = 7
+    horizon: PositiveInt = 50
+    hidden: PositiveInt = 1024
+    layers: PositiveInt = 16
+    heads: PositiveInt = 16
+    mlp_ratio: PositiveFloat = 4.0
+    backbone_width: PositiveInt
+    feature_dim: PositiveInt = 768
+    num_visual_tokens: PositiveInt = 256
+    state_dim: NonNegativeInt = 0
+    time_embed_dim: PositiveInt = 256
+    num_integration_steps: PositiveInt = 10
+    noise_at: Literal["t0", "t1"] = "t0"
+    time_sampling: Literal["uniform", "beta"] = "uniform"
+    time_beta_alpha: PositiveFloat = 1.5
+    time_beta_beta: PositiveFloat = 1.0
+    condition_routing: Literal["alternate", "concat"] = "alternate"
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "FlowExpertSpec":
+        if self.hidden % self.heads:
+            raise ValueError(f"expert.hidden {self.hidden} is not divisible by expert.heads {self.heads}")
+        if self.condition_routing == "alternate" and self.num_cross_blocks < 2:
+            raise ValueError(
+                f"expert.condition_routing='alternate' needs at least 2 cross-attention blocks "
+                f"(expert.layers >= 3), got expert.layers={self.layers}"
+            )
+        return self
+
+    def block_kind(self, i: int) -> Literal["cross", "self"]:
+        """Blocks alternate, starting with cross-attention."""
+        return "cross" if i % 2 == 0 else "self"
+
+    @property
+    def num_cross_blocks(self) -> int:
+        return (self.layers + 1) // 2
+
+    def cross_stream(self, cross_index: int) -> Literal["context", "visual", "both"]:
+        if self.condition_routing == "concat":
+            return "both"
+        return "context" if cross_index % 2 == 0 else "visual"
