@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from wamcore.experts.policy import ScriptedExpert, make_expert_policy, _expmap, _rotvec
+from wamcore.experts.privileged import extract
+from wamcore.protocol import ActionChunkPolicy, ObservationBatch
+
+
+def _obs(privs, steps):
+    b = len(privs)
+    return ObservationBatch(instructions=["x"] * b, images={}, state=np.zeros((b, 8), np.float32),
+                            episode_ids=[f"ep{i}" for i in range(b)], steps=np.asarray(steps),
+                            privileged=privs)
+
+
+def test_protocol_shape_contract(object_env):
+    env, _, init = object_env
+    pol = make_expert_policy(horizon=8)
+    assert isinstance(pol, ActionChunkPolicy)
+    md = pol.metadata()
+    assert md["action_dim"] == 7 and md["horizon"] == 8
+    assert md["privileged_extractor"] == "wamcore.experts.privileged:extract"
+    env.reset()
+    env.set_init_state(init[1])
+    p1 = extract(env)
+    env.set_init_state(init[2])
+    p2 = extract(env)
+    pol.reset(["ep0", "ep1"])
+    out = pol.predict(_obs([p1, p2], [0, 0]))
+    assert out.shape == (2, 8, 7) and out.dtype == np.float32
+    assert np.all(np.isfinite(out)) and np.all(np.abs(out) <= 1.0)
+    assert np.abs(out[..., :3]).max() > 0.1  # it moves towards the object
+    assert np.all(out[..., 6] == -1.0)  # gripper open while approaching
+
+
+def test_unsupported_goal_reports_status(object_env):
+    env, _, init = object_env
+    env.reset()
+    env.set_init_state(init[0])
+    priv = extract(env)
+    priv["goal"] = [["turnon", "flat_stove_1"]]
+    pol = ScriptedExpert(horizon=4)
+    pol.reset(["ep0"])
+    out = pol.predict(_obs([priv], [0]))
+    st = pol.status("ep0")
+    assert st["status"] == "unsupported" and "turnon" in st["reason"]
+    assert np.all(out[..., :6] == 0)
+
+
+def test_missing_privileged_is_a_clear_error():
+    pol = ScriptedExpert()
+    obs = ObservationBatch(["x"], {}, np.zeros((1, 8)), ["a"], np.array([0]), None)
+    with pytest.raises(ValueError, match="privileged"):
+        pol.predict(obs)
+    with pytest.raises(ValueError, match="horizon"):
+        ScriptedExpert(horizon=0)
+
+
+def test_rotvec_expmap_roundtrip():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        v = rng.normal(size=3)
+        v *= rng.uniform(0, 3.1) / np.linalg.norm(v)
+        np.testing.assert_allclose(_rotvec(_expmap(v)), v, atol=1e-6)

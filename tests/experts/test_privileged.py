@@ -1,0 +1,40 @@
+import pickle
+
+import numpy as np
+
+from wamcore.experts.privileged import extract
+
+
+def test_extract_keys_and_values_for_libero_object(object_env):
+    env, task, init = object_env
+    env.reset()
+    env.set_init_state(init[0])
+    d = extract(env)
+    for key in ("eef_pos", "eef_mat", "eef_vel", "eef_quat", "gripper_qpos", "bodies", "sites",
+                "articulation", "goal", "initial_state", "obj_of_interest", "language",
+                "problem_name", "success"):
+        assert key in d, key
+    assert d["goal"] == [["in", "alphabet_soup_1", "basket_1_contain_region"]]
+    assert "basket_1_contain_region" in d["sites"]
+    assert d["sites"]["basket_1_contain_region"]["parent"] == "basket_1"
+    soup = d["bodies"]["alphabet_soup_1"]
+    assert set(soup) >= {"pos", "quat", "mat", "bbox_lo", "bbox_hi", "is_fixture", "joint_qpos"}
+    # Body pose matches the simulator; the box is non-degenerate and holds the origin.
+    sim = env.env.sim
+    np.testing.assert_allclose(soup["pos"], sim.data.body_xpos[env.env.obj_body_id["alphabet_soup_1"]])
+    assert np.all(soup["bbox_hi"] - soup["bbox_lo"] > 0.01)
+    assert np.all(soup["bbox_lo"] < 0) and np.all(soup["bbox_hi"] > 0)
+    np.testing.assert_allclose(d["eef_mat"] @ d["eef_mat"].T, np.eye(3), atol=1e-6)
+    assert d["eef_mat"][2, 2] < -0.9  # gripper points down at the start
+    assert d["success"] is False
+    # Crosses process boundaries: only plain data inside.
+    assert pickle.loads(pickle.dumps(d))["goal"] == d["goal"]
+
+
+def test_extract_accepts_inner_env_and_rejects_other(object_env):
+    env, _, _ = object_env
+    assert extract(env.env)["problem_name"] == extract(env)["problem_name"]
+    import pytest
+
+    with pytest.raises(TypeError, match="LIBERO env"):
+        extract(object())

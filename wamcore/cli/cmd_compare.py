@@ -1,0 +1,34 @@
+"""``wamcore compare A B``: paired success rates, exact McNemar p-values, retention criterion."""
+
+from __future__ import annotations
+
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("compare", help="paired comparison of two results folders (B against reference A)")
+    p.add_argument("results_a", help="reference results folder (or results .jsonl beside an eval_spec.json)")
+    p.add_argument("results_b", help="candidate results folder")
+    p.add_argument("--max-drop", type=float, default=2.0, help="retention criterion: largest allowed pooled drop, pp")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--out", help="also write the JSON result to this file")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import json
+    from pathlib import Path
+
+    from wamcore.eval.results import ResultsError, atomic_write_text
+    from wamcore.eval.stats import compare_folders, compare_table
+
+    try:
+        result = compare_folders(args.results_a, args.results_b, max_drop_pp=args.max_drop)
+    except (ResultsError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(result, indent=2)
+    if args.out:
+        atomic_write_text(Path(args.out), text + "\n")
+    print(text if args.json else compare_table(result))
+    return 0

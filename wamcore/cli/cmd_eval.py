@@ -1,0 +1,58 @@
+"""``wamcore eval``: closed-loop LIBERO evaluation of a policy into a results folder."""
+
+from __future__ import annotations
+
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a policy in the LIBERO simulator (paired, resumable)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--policy", help="zero | expert | module:factory | checkpoint/export folder")
+    src.add_argument("--policy-url", help="ws://host:port of a 'wamcore serve' policy server")
+    spec = p.add_mutually_exclusive_group()
+    spec.add_argument("--preset", default=None, help="eval spec preset: paper | smoke (default: paper)")
+    spec.add_argument("--spec", help="eval spec file (JSON or YAML, fields of wamcore.eval.EvalSpec)")
+    p.add_argument("--out", required=True, help="results folder (rerunning into it resumes)")
+    p.add_argument("--workers", type=int, default=1, help="parallel simulator processes")
+    p.add_argument("--shard", help="K/N: evaluate only shard K (0-based) of N")
+    p.add_argument("--video", action="store_true", help="write one mp4 per episode under OUT/videos")
+    p.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"], help="offscreen rendering backend")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def build_spec(args):
+    from wamcore.eval.spec import get_preset, load_spec
+
+    return load_spec(args.spec) if args.spec else get_preset(args.preset or "paper")
+
+
+def run(args) -> int:
+    from pydantic import ValidationError
+
+    from wamcore.serve.client import RemotePolicyError
+
+    from wamcore.eval.keys import parse_shard
+    from wamcore.eval.policies import resolve_policy
+    from wamcore.eval.results import summary_markdown
+    from wamcore.eval.runner import run_eval
+
+    try:
+        spec = build_spec(args)
+        shard = parse_shard(args.shard)
+        if args.policy_url:
+            from wamcore.serve.client import RemotePolicy
+
+            policy = RemotePolicy(args.policy_url)
+            info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name")}
+        else:
+            policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk)
+            info = {"policy": args.policy, "name": policy.metadata().get("name")}
+        summary = run_eval(policy, spec, args.out, workers=args.workers, shard=shard, video=args.video,
+                           policy_info=info, progress=not args.no_progress, mujoco_gl=args.mujoco_gl)
+    except (ValueError, ValidationError, OSError, TypeError, RemotePolicyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(summary_markdown(summary))
+    return 0

@@ -1,0 +1,64 @@
+"""``wamcore export CHECKPOINT OUT`` and ``wamcore verify CHECKPOINT EXPORT``."""
+
+from __future__ import annotations
+
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="write the inference-reachable part of a stage-2 checkpoint")
+    p.add_argument("checkpoint", help="stage-2 checkpoint folder")
+    p.add_argument("out", help="export folder to write (atomically)")
+    p.add_argument("--device", default="cpu", help="device the reachability trace runs on")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing export folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of the probe inputs")
+    p.set_defaults(func=run_export)
+
+    v = sub.add_parser("verify", help="check an export against its training checkpoint, key by key")
+    v.add_argument("checkpoint")
+    v.add_argument("export")
+    v.add_argument("--device", default="cpu")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--json", action="store_true", help="print the result as JSON")
+    v.add_argument("--out", help="also write the result as JSON to this file")
+    v.set_defaults(func=run_verify)
+
+
+def run_export(args) -> int:
+    from wamcore.export.export import export_checkpoint
+    from wamcore.export.manifest import ExportError
+    from wamcore.specs import SpecError
+    from wamcore.train.checkpoint import CheckpointError
+
+    try:
+        result = export_checkpoint(args.checkpoint, args.out, device=args.device, overwrite=args.overwrite,
+                                   seed=args.seed)
+    except (ExportError, CheckpointError, SpecError, FileExistsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    s = result.summary()
+    k = s["keys"]
+    print(f"wrote {s['path']}: {k['retained']} retained, {k['training_only']} training-only, {k['alias']} alias keys; "
+          f"unique parameters {s['raw_unique_params']:,} raw -> {s['deploy_unique_params']:,} deploy "
+          f"({s['change_pct']:+.2f}%)")
+    return 0
+
+
+def run_verify(args) -> int:
+    import json
+
+    from wamcore.export.manifest import ExportError
+    from wamcore.export.verify import verify_export
+    from wamcore.io import atomic_write_json
+    from wamcore.specs import SpecError
+    from wamcore.train.checkpoint import CheckpointError
+
+    try:
+        report = verify_export(args.checkpoint, args.export, device=args.device, seed=args.seed)
+    except (ExportError, CheckpointError, SpecError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.out:
+        atomic_write_json(args.out, report.to_json())
+    print(json.dumps(report.to_json(), indent=2) if args.json else report.text())
+    return 0 if report.ok else 1

@@ -1,0 +1,171 @@
+"""LIBERO access: task resolution, environment creation and the eval spec's observation preprocessing.
+
+Everything that imports mujoco runs in a worker process, after ``MUJOCO_GL`` is set there.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from wamcore.eval.spec import EvalSpec
+
+
+class EvalInputError(ValueError):
+    """A suite, task or policy input that does not exist or does not fit the spec."""
+
+
+@dataclass(frozen=True)
+class TaskRef:
+    suite: str
+    task: int
+    name: str
+    instruction: str
+
+
+def _suite(name: str):
+    """The suite object; LIBERO's chatter goes to stderr so stdout stays machine-readable."""
+    import contextlib
+    import sys
+
+    from libero.libero import benchmark
+
+    with contextlib.redirect_stdout(sys.stderr):
+        return benchmark.get_benchmark_dict()[name]()
+
+
+def _suite_names() -> list[str]:
+    from libero.libero import benchmark
+
+    return list(benchmark.get_benchmark_dict())
+
+
+def resolve_tasks(spec: EvalSpec) -> list[TaskRef]:
+    """The tasks the spec names, in spec order; unknown names raise with the valid ones listed."""
+    bench = _suite_names()
+    refs: list[TaskRef] = []
+    for s in spec.suites:
+        if s.name not in bench:
+            standard = [n for n in ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")]
+            raise EvalInputError(
+                f"unknown LIBERO suite {s.name!r}; valid suites: {standard} "
+                f"(and {len(bench) - len(standard)} LIBERO-PRO variants: {sorted(set(bench) - set(standard))})"
+            )
+        suite = _suite(s.name)
+        names = [suite.get_task(i).name for i in range(suite.n_tasks)]
+        chosen = range(suite.n_tasks) if s.tasks == "all" else s.tasks
+        for t in chosen:
+            if isinstance(t, int):
+                if not 0 <= t < suite.n_tasks:
+                    raise EvalInputError(
+                        f"suite {s.name!r}: task index {t} out of range 0..{suite.n_tasks - 1}; tasks: {names}"
+                    )
+                idx = t
+            else:
+                if t not in names:
+                    raise EvalInputError(f"suite {s.name!r}: unknown task {t!r}; valid tasks: {names}")
+                idx = names.index(t)
+            task = suite.get_task(idx)
+            refs.append(TaskRef(suite=s.name, task=idx, name=task.name, instruction=task.language))
+    return refs
+
+
+class LiberoTaskEnv:
+    """One task's environment, reused across its trials (creation takes seconds)."""
+
+    def __init__(self, spec: EvalSpec, suite_name: str, task: int):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        from libero.libero import get_libero_path
+        from libero.libero.envs import OffScreenRenderEnv
+
+        self.spec = spec
+        suite = _suite(suite_name)
+        t = suite.get_task(task)
+        self.instruction = t.language
+        self.init_states = np.asarray(suite.get_task_init_states(task))
+        if spec.trials_per_task > len(self.init_states):
+            raise EvalInputError(
+                f"trials_per_task={spec.trials_per_task} but {suite_name} task {task} has only "
+                f"{len(self.init_states)} init states"
+            )
+        bddl = os.path.join(get_libero_path("bddl_files"), t.problem_folder, t.bddl_file)
+        kwargs = dict(bddl_file_name=bddl, camera_heights=spec.render_size, camera_widths=spec.render_size,
+                      hard_reset=spec.hard_reset)
+        if spec.render_cameras:
+            kwargs["camera_names"] = list(spec.cameras.values())
+        else:
+            kwargs.update(use_camera_obs=False, has_offscreen_renderer=False)
+        self.env = OffScreenRenderEnv(**kwargs)
+
+    def reset(self, trial: int) -> dict:
+        """Seed, reset, load init state ``trial``, then the settle steps."""
+        self.env.seed(self.spec.seed)  # per episode, so results do not depend on worker scheduling
+        self.env.reset()
+        obs = self.env.set_init_state(self.init_states[trial])
+        for _ in range(self.spec.settle_steps):
+            obs, _, _, _ = self.env.step(self.spec.settle_action)
+        return obs
+
+    def step(self, action: np.ndarray):
+        return self.env.step(action)
+
+    def close(self) -> None:
+        try:
+            self.env.close()
+        except Exception:  # teardown of EGL contexts can fail at exit; nothing to save
+            pass
+
+
+def quat_to_axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Axis-angle (3,) of a unit quaternion in robosuite's (x, y, z, w) order."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    w = float(np.clip(q[3], -1.0, 1.0))
+    s = np.sqrt(max(1.0 - w * w, 0.0))
+    if s < 1e-8:
+        return np.zeros(3, dtype=np.float64)
+    return q[:3] * (2.0 * np.arccos(w) / s)
+
+
+def state_vector(obs: dict) -> np.ndarray:
+    return np.concatenate(
+        [obs["robot0_eef_pos"], quat_to_axis_angle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]
+    ).astype(np.float32)
+
+
+def upright(img: np.ndarray, spec: EvalSpec) -> np.ndarray:
+    return np.ascontiguousarray(img[::-1, ::-1]) if spec.rotate_180 else img
+
+
+def resize_with_pad(img: np.ndarray, size: int) -> np.ndarray:
+    """Keep the aspect ratio, pad with black to a ``size`` x ``size`` square (bilinear)."""
+    from PIL import Image
+
+    h, w = img.shape[:2]
+    if (h, w) == (size, size):
+        return img
+    scale = size / max(h, w)
+    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+    resized = np.asarray(Image.fromarray(img).resize((nw, nh), Image.BILINEAR))
+    out = np.zeros((size, size, 3), dtype=np.uint8)
+    top, left = (size - nh) // 2, (size - nw) // 2
+    out[top : top + nh, left : left + nw] = resized
+    return out
+
+
+def policy_images(obs: dict, spec: EvalSpec) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(images at the policy size, upright images at render size for video) per view."""
+    if not spec.render_cameras:
+        return {}, {}
+    full = {view: upright(obs[f"{cam}_image"], spec) for view, cam in spec.cameras.items()}
+    return {v: resize_with_pad(im, spec.policy_image_size) for v, im in full.items()}, full
+
+
+def postprocess_action(action: np.ndarray, spec: EvalSpec) -> np.ndarray:
+    a = np.asarray(action, dtype=np.float64).copy()
+    if spec.clip_actions:
+        a = np.clip(a, -1.0, 1.0)
+    if spec.binarize_gripper:
+        a[-1] = 1.0 if a[-1] > 0 else -1.0
+    return a

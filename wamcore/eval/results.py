@@ -1,0 +1,197 @@
+"""Results folders: ``eval_spec.json``, one or more ``results*.jsonl`` and the summaries.
+
+Every finished episode is one JSON line, appended and fsynced at once, keyed by
+(suite, task, episode). Shards write their own file; readers merge every file in the folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Iterable
+
+from wamcore.eval.spec import EvalSpec, spec_differences
+
+SPEC_FILE = "eval_spec.json"
+POLICY_FILE = "policy.json"
+Key = tuple[str, int, int]
+
+
+class ResultsError(ValueError):
+    """A results folder that is inconsistent (spec mismatch, duplicated or unpaired keys)."""
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def key_of(rec: dict) -> Key:
+    return (rec["suite"], int(rec["task"]), int(rec["episode"]))
+
+
+def key_str(key: Key) -> str:
+    return f"{key[0]}/{key[1]}/{key[2]}"
+
+
+def results_file_name(shard: tuple[int, int] | None) -> str:
+    return "results.jsonl" if shard is None else f"results.shard-{shard[0]}-of-{shard[1]}.jsonl"
+
+
+def _check_json_match(path: Path, expected: dict, what: str, hint: str, ignore: tuple[str, ...] = ()) -> None:
+    saved = json.loads(path.read_text())
+    diff = [d for d in spec_differences(saved, expected) if d not in ignore]
+    if diff:
+        raise ResultsError(f"{path} holds a different {what}; differing fields: {diff}. {hint}")
+
+
+def prepare_folder(out: Path, spec: EvalSpec, policy_info: dict[str, Any]) -> None:
+    """Create ``out`` or check that what it holds was made with the same spec and policy."""
+    out.mkdir(parents=True, exist_ok=True)
+    spec_path, policy_path = out / SPEC_FILE, out / POLICY_FILE
+    hint = "Use a new --out folder, or the spec/policy this folder was made with."
+    expected = spec.model_dump(mode="json")
+    if spec_path.exists():
+        _check_json_match(spec_path, expected, "eval spec", hint)
+    else:
+        atomic_write_text(spec_path, spec.to_json())
+    if policy_path.exists():
+        _check_json_match(policy_path, policy_info, "policy", hint, ignore=("url",))  # a server may move
+    else:
+        atomic_write_text(policy_path, json.dumps(policy_info, indent=2, sort_keys=True))
+
+
+def read_spec(folder: Path) -> EvalSpec:
+    folder = Path(folder)
+    path = (folder.parent if folder.is_file() else folder) / SPEC_FILE
+    if not path.exists():
+        raise ResultsError(f"{folder} has no {SPEC_FILE}: not a results folder written by 'wamcore eval'")
+    return EvalSpec.model_validate_json(path.read_text())
+
+
+def read_records(folder: Path, check_duplicates: bool = True) -> list[dict]:
+    """All episode records of every results file in ``folder``.
+
+    A last line cut short by a kill is ignored (its episode reruns); duplicated keys are an error.
+    """
+    folder = Path(folder)
+    if folder.is_file():
+        files = [folder]
+    else:
+        files = sorted(folder.glob("results*.jsonl"))
+    records: list[dict] = []
+    for path in files:
+        lines = path.read_text().split("\n")
+        for i, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                if i == len(lines) - 1:  # torn final write, no newline yet
+                    continue
+                raise ResultsError(f"{path}:{i + 1}: not valid JSON ({exc})") from exc
+    if check_duplicates:
+        seen: dict[Key, int] = defaultdict(int)
+        for r in records:
+            seen[key_of(r)] += 1
+        dup = sorted(k for k, n in seen.items() if n > 1)
+        if dup:
+            raise ResultsError(f"{folder}: duplicated episode keys: {[key_str(k) for k in dup]}")
+    return records
+
+
+class ResultWriter:
+    """Appends one line per finished episode, durably (flush + fsync)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if self.path.exists():
+            data = self.path.read_bytes()
+            if data and not data.endswith(b"\n"):  # drop a line torn by a kill
+                with open(self.path, "r+b") as f:
+                    f.truncate(data.rfind(b"\n") + 1)
+        self._f = open(self.path, "a")
+
+    def append(self, record: dict) -> None:
+        self._f.write(json.dumps(record, sort_keys=True) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        self._f.close()
+
+
+# --------------------------------------------------------------------------- summaries
+
+
+def _rate(rows: Iterable[dict]) -> dict[str, Any]:
+    rows = list(rows)
+    n = len(rows)
+    s = sum(1 for r in rows if r["success"])
+    e = sum(1 for r in rows if r.get("error"))
+    return {"episodes": n, "successes": s, "errors": e, "success_rate": (s / n if n else None)}
+
+
+def summarize(records: list[dict], spec: EvalSpec | None = None) -> dict[str, Any]:
+    """Per task, per suite and pooled success rates (errors count as failures)."""
+    by_suite: dict[str, list[dict]] = defaultdict(list)
+    by_task: dict[tuple[str, int], list[dict]] = defaultdict(list)
+    for r in records:
+        by_suite[r["suite"]].append(r)
+        by_task[(r["suite"], int(r["task"]))].append(r)
+    order = [s.name for s in spec.suites] if spec else sorted(by_suite)
+    order += sorted(set(by_suite) - set(order))
+    tasks = []
+    for (suite, task), rows in sorted(by_task.items(), key=lambda kv: (order.index(kv[0][0]), kv[0][1])):
+        tasks.append({"suite": suite, "task": task, "task_name": rows[0].get("task_name", ""), **_rate(rows)})
+    out: dict[str, Any] = {
+        "tasks": tasks,
+        "suites": [{"suite": s, **_rate(by_suite[s])} for s in order if s in by_suite],
+        "pooled": _rate(records),
+    }
+    if spec is not None:
+        from wamcore.eval.keys import expected_keys_count
+
+        out["expected_episodes"] = expected_keys_count(spec)
+    out["complete"] = out.get("expected_episodes") == len(records) if spec is not None else None
+    return out
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.2f}"
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    lines = ["# LIBERO evaluation summary", ""]
+    p = summary["pooled"]
+    lines.append(
+        f"Pooled: **{_pct(p['success_rate'])} %** ({p['successes']}/{p['episodes']}, {p['errors']} errors)"
+        + (f"; {summary['expected_episodes']} episodes expected" if "expected_episodes" in summary else "")
+    )
+    lines += ["", "| suite | success % | successes | episodes | errors |", "|---|---:|---:|---:|---:|"]
+    for s in summary["suites"]:
+        lines.append(f"| {s['suite']} | {_pct(s['success_rate'])} | {s['successes']} | {s['episodes']} | {s['errors']} |")
+    lines += ["", "| suite | task | name | success % | successes | episodes | errors |", "|---|---:|---|---:|---:|---:|---:|"]
+    for t in summary["tasks"]:
+        lines.append(
+            f"| {t['suite']} | {t['task']} | {t['task_name']} | {_pct(t['success_rate'])} | {t['successes']} | "
+            f"{t['episodes']} | {t['errors']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(folder: Path) -> dict[str, Any]:
+    """(Re)write ``summary.json`` and ``summary.md`` from every results file in ``folder``."""
+    folder = Path(folder)
+    spec = read_spec(folder)
+    summary = summarize(read_records(folder), spec)
+    atomic_write_text(folder / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(folder / "summary.md", summary_markdown(summary))
+    return summary

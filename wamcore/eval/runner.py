@@ -1,0 +1,278 @@
+"""The closed-loop harness: N simulator workers in lockstep, one batched policy call per chunk."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from multiprocessing.connection import wait
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wamcore.eval.keys import all_keys, shard_keys
+from wamcore.eval.libero_env import EvalInputError, resolve_tasks
+from wamcore.eval.results import (
+    ResultWriter,
+    key_of,
+    prepare_folder,
+    read_records,
+    results_file_name,
+    write_summary,
+)
+from wamcore.eval.spec import EvalSpec
+from wamcore.eval.worker import worker_main
+from wamcore.protocol import ActionChunkPolicy, ObservationBatch
+
+MAX_ATTEMPTS = 2  # a crashed worker's episode is retried once
+
+
+@dataclass
+class _Job:
+    suite: str
+    task: int
+    task_name: str
+    episode: int
+    max_steps: int
+    attempts: int = 0
+    started: float = 0.0
+    step: int = 0
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.suite, self.task, self.episode)
+
+    @property
+    def episode_id(self) -> str:
+        return f"{self.suite}/{self.task}/{self.episode}"
+
+
+@dataclass
+class _Worker:
+    proc: Any
+    conn: Any
+    task_key: tuple[str, int] | None = None
+    job: _Job | None = None
+    fresh: bool = False  # next obs is the episode's first
+    obs: dict | None = field(default=None, repr=False)
+
+
+class _Pool:
+    def __init__(self, n: int, spec: EvalSpec, extractor: str | None, extractor_kwargs: dict, video_dir: str | None,
+                 mujoco_gl: str):
+        self.ctx = mp.get_context("spawn")  # a fresh process per rendering context; never fork a GL state
+        self.args = (spec.model_dump_json(), extractor, extractor_kwargs, video_dir, mujoco_gl)
+        self.workers = [self._spawn() for _ in range(n)]
+
+    def _spawn(self) -> _Worker:
+        parent, child = self.ctx.Pipe()
+        proc = self.ctx.Process(target=worker_main, args=(child, *self.args), daemon=True)
+        proc.start()
+        child.close()
+        return _Worker(proc=proc, conn=parent)
+
+    def replace(self, w: _Worker) -> _Worker:
+        self._stop(w, graceful=False)
+        new = self._spawn()
+        self.workers[self.workers.index(w)] = new
+        return new
+
+    @staticmethod
+    def recv(w: _Worker):
+        """The worker's reply, or None if its process died."""
+        while True:
+            if w.conn.poll():
+                try:
+                    return w.conn.recv()
+                except (EOFError, OSError):
+                    return None
+            ready = wait([w.conn, w.proc.sentinel])
+            if w.conn not in ready:
+                return None
+
+    @staticmethod
+    def _stop(w: _Worker, graceful: bool) -> None:
+        if graceful and w.proc.is_alive():
+            try:
+                w.conn.send(("close",))
+            except (BrokenPipeError, OSError):
+                pass
+            w.proc.join(timeout=15)
+        if w.proc.is_alive():
+            w.proc.terminate()
+            w.proc.join(timeout=5)
+        w.conn.close()
+
+    def close(self) -> None:
+        for w in self.workers:
+            self._stop(w, graceful=True)
+
+
+def _pick(todo: deque, w: _Worker) -> _Job:
+    """Prefer a job of the task this worker's env already holds (env creation takes seconds)."""
+    for i, job in enumerate(todo):
+        if (job.suite, job.task) == w.task_key:
+            del todo[i]
+            return job
+    return todo.popleft()
+
+
+def run_eval(
+    policy: ActionChunkPolicy,
+    spec: EvalSpec,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    shard: tuple[int, int] | None = None,
+    video: bool = False,
+    policy_info: dict[str, Any] | None = None,
+    progress: bool = True,
+    mujoco_gl: str = "egl",
+) -> dict[str, Any]:
+    """Evaluate ``policy`` on every pending episode of ``spec`` (this shard), appending to ``out``.
+
+    Finished keys already in ``out`` are skipped. Returns the folder's summary.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if video and not spec.render_cameras:
+        raise EvalInputError("--video needs camera rendering, but the eval spec has render_cameras=false")
+    out = Path(out)
+    tasks = resolve_tasks(spec)
+    meta = policy.metadata()
+    if meta.get("action_dim", 7) != spec.action_dim:
+        raise EvalInputError(f"policy metadata action_dim={meta.get('action_dim')} but the eval spec needs {spec.action_dim}")
+    prepare_folder(out, spec, policy_info or {"name": meta.get("name", type(policy).__name__)})
+    max_steps = {s.name: s.max_steps for s in spec.suites}
+    names = {(t.suite, t.task): t.name for t in tasks}
+    keys = shard_keys(all_keys(spec, tasks), shard)
+    finished = {key_of(r) for r in read_records(out)}
+    todo = deque(
+        _Job(suite=k[0], task=k[1], task_name=names[(k[0], k[1])], episode=k[2], max_steps=max_steps[k[0]])
+        for k in keys if k not in finished
+    )
+    extractor = meta.get("privileged_extractor")
+    video_dir = None
+    if video:
+        (out / "videos").mkdir(exist_ok=True)
+        video_dir = str(out / "videos")
+    writer = ResultWriter(out / results_file_name(shard))
+    done_before = len(keys) - len(todo)
+    prior = [r for r in read_records(out) if key_of(r) in set(keys)]
+    successes = sum(1 for r in prior if r["success"])
+    n_done = done_before
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(keys), initial=done_before, unit="ep", desc="LIBERO eval", disable=not progress,
+               dynamic_ncols=True)
+    pool = None
+
+    def record(job: _Job, success: bool, steps: int, error: str | None) -> None:
+        nonlocal successes, n_done
+        writer.append({
+            "suite": job.suite, "task": job.task, "task_name": job.task_name, "episode": job.episode,
+            "success": bool(success and not error), "steps": int(steps), "wall_s": round(time.time() - job.started, 3),
+            "seed": spec.seed, "init_state": job.episode, "attempts": job.attempts + 1, "error": error,
+        })
+        successes += int(bool(success and not error))
+        n_done += 1
+        bar.update(1)
+        bar.set_postfix(success=f"{successes / n_done:.1%}")
+
+    try:
+        if todo:
+            pool = _Pool(min(workers, len(todo)), spec, extractor, dict(meta.get("privileged_extractor_kwargs", {})),
+                         video_dir, mujoco_gl)
+        while pool is not None and (todo or any(w.job for w in pool.workers)):
+            for w in pool.workers:
+                if w.job is None and todo:
+                    w.job = _pick(todo, w)
+                    w.job.started, w.job.step = time.time(), 0
+                    w.task_key, w.fresh = (w.job.suite, w.job.task), True
+                    w.conn.send(("episode", {"suite": w.job.suite, "task": w.job.task, "episode": w.job.episode,
+                                             "max_steps": w.job.max_steps}))
+            waiting: list[_Worker] = []
+            new_ids: list[str] = []
+            for i, w in enumerate(list(pool.workers)):
+                if w.job is None or w.obs is not None:
+                    continue
+                msg = pool.recv(w)
+                if msg is None:  # the process died: retry once on a fresh worker
+                    w.proc.join(timeout=5)
+                    job, code = w.job, w.proc.exitcode
+                    w = pool.replace(w)
+                    if job.attempts + 1 < MAX_ATTEMPTS:
+                        job.attempts += 1
+                        todo.appendleft(job)
+                    else:
+                        record(job, False, job.step, f"worker process died (exit code {code}) on {MAX_ATTEMPTS} attempts")
+                    continue
+                kind, payload = msg
+                if kind == "obs":
+                    w.obs = payload
+                    w.job.step = payload["step"]
+                    if w.fresh:
+                        new_ids.append(w.job.episode_id)
+                        w.fresh = False
+                    waiting.append(w)
+                elif kind == "done":
+                    record(w.job, payload["success"], payload["steps"], None)
+                    w.job = None
+                else:
+                    record(w.job, False, w.job.step, f"worker error: {payload}")
+                    w.job, w.task_key = None, None  # rebuild the env: its state is unknown
+            if not waiting:
+                continue
+            _policy_step(policy, spec, waiting, new_ids, record)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+        writer.close()
+    return write_summary(out)
+
+
+def _policy_step(policy, spec: EvalSpec, waiting: list[_Worker], new_ids: list[str], record) -> None:
+    """One batched ``predict`` for every waiting episode; bad output fails only the episodes it concerns."""
+    obs = [w.obs for w in waiting]
+    jobs = [w.job for w in waiting]
+    views = list(obs[0]["images"])
+    batch = ObservationBatch(
+        instructions=[o["instruction"] for o in obs],
+        images={v: np.stack([o["images"][v] for o in obs]) for v in views},
+        state=np.stack([o["state"] for o in obs]).astype(np.float32),
+        episode_ids=[j.episode_id for j in jobs],
+        steps=np.array([o["step"] for o in obs], dtype=np.int64),
+        privileged=[o["privileged"] for o in obs] if obs[0]["privileged"] is not None else None,
+        extra={"suite": [j.suite for j in jobs], "task": [j.task for j in jobs],
+               "task_name": [j.task_name for j in jobs], "episode": [j.episode for j in jobs],
+               "seed": [spec.seed] * len(jobs)},
+    )
+    for w in waiting:
+        w.obs = None
+    bsz = len(waiting)
+    try:
+        if new_ids:
+            policy.reset(new_ids)
+        actions = np.asarray(policy.predict(batch))
+    except Exception as exc:
+        for w, o in zip(waiting, obs):
+            record(w.job, False, o["step"], f"policy raised {type(exc).__name__}: {exc}")
+            w.job = None
+        return
+    if actions.ndim != 3 or actions.shape[0] != bsz or actions.shape[2] != spec.action_dim or actions.shape[1] < 1:
+        for w, o in zip(waiting, obs):
+            record(w.job, False, o["step"],
+                   f"policy returned actions of shape {tuple(actions.shape)}; expected ({bsz}, H>=1, {spec.action_dim})")
+            w.job = None
+        return
+    chunk = actions[:, : spec.actions_per_chunk].astype(np.float64)
+    for i, (w, o) in enumerate(zip(waiting, obs)):
+        if not np.all(np.isfinite(chunk[i])):
+            record(w.job, False, o["step"], f"policy returned non-finite action values at step {o['step']}")
+            w.job = None
+            continue
+        w.conn.send(("act", chunk[i]))

@@ -1,0 +1,101 @@
+"""Paired comparison of two results folders: exact McNemar test and the retention criterion."""
+
+from __future__ import annotations
+
+from math import comb
+from pathlib import Path
+from typing import Any
+
+from wamcore.eval.results import ResultsError, key_of, key_str, read_records, read_spec
+from wamcore.eval.spec import spec_differences
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value: binomial(b + c, 1/2), p = min(1, 2 P(X <= min(b, c)))."""
+    if b < 0 or c < 0:
+        raise ValueError(f"discordant counts must be >= 0, got b={b}, c={c}")
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(comb(n, i) for i in range(min(b, c) + 1))
+    # exact integer arithmetic until the one division
+    return min(1.0, 2 * tail / 2**n)
+
+
+def _row(name: str, pairs: list[tuple[bool, bool]], max_drop_pp: float) -> dict[str, Any]:
+    n = len(pairs)
+    sa = sum(a for a, _ in pairs)
+    sb = sum(b for _, b in pairs)
+    b = sum(1 for x, y in pairs if x and not y)  # only A succeeded
+    c = sum(1 for x, y in pairs if y and not x)  # only B succeeded
+    rate_a, rate_b = sa / n, sb / n
+    diff = 100.0 * (rate_b - rate_a)
+    return {
+        "group": name,
+        "episodes": n,
+        "successes_a": sa,
+        "successes_b": sb,
+        "success_a_pct": 100.0 * rate_a,
+        "success_b_pct": 100.0 * rate_b,
+        "diff_pp": diff,
+        "b_only_a": b,
+        "c_only_b": c,
+        "p_value": mcnemar_exact(b, c),
+        "retention_holds": diff >= -max_drop_pp - 1e-9,
+    }
+
+
+def compare_folders(path_a: str | Path, path_b: str | Path, max_drop_pp: float = 2.0) -> dict[str, Any]:
+    """Pair episodes by (suite, task, episode) and compare B against A (B's drop is checked)."""
+    spec_a, spec_b = read_spec(path_a), read_spec(path_b)
+    diff = spec_differences(spec_a.model_dump(mode="json"), spec_b.model_dump(mode="json"))
+    if diff:
+        raise ResultsError(f"{path_a} and {path_b} were evaluated with different eval specs; differing fields: {diff}")
+    ra, rb = read_records(path_a), read_records(path_b)
+    a = {key_of(r): r for r in ra}
+    b = {key_of(r): r for r in rb}
+    only_a, only_b = sorted(set(a) - set(b)), sorted(set(b) - set(a))
+    if only_a or only_b:
+        raise ResultsError(
+            "unpaired episode keys: "
+            f"only in {path_a}: {[key_str(k) for k in only_a]}; only in {path_b}: {[key_str(k) for k in only_b]}"
+        )
+    if not a:
+        raise ResultsError(f"{path_a} and {path_b} hold no episodes")
+    keys = sorted(a)
+    order = [s.name for s in spec_a.suites]
+    rows = []
+    for suite in order + sorted({k[0] for k in keys} - set(order)):
+        pairs = [(bool(a[k]["success"]), bool(b[k]["success"])) for k in keys if k[0] == suite]
+        if pairs:
+            rows.append(_row(suite, pairs, max_drop_pp))
+    pooled = _row("pooled", [(bool(a[k]["success"]), bool(b[k]["success"])) for k in keys], max_drop_pp)
+    return {
+        "a": str(path_a),
+        "b": str(path_b),
+        "max_drop_pp": max_drop_pp,
+        "suites": rows,
+        "pooled": pooled,
+        "retention_holds": pooled["retention_holds"],
+        "errors_a": sum(1 for r in ra if r.get("error")),
+        "errors_b": sum(1 for r in rb if r.get("error")),
+    }
+
+
+def compare_table(result: dict[str, Any]) -> str:
+    header = ("group", "episodes", "A %", "B %", "diff pp", "b (A only)", "c (B only)", "p (McNemar)", "retention")
+    table = [header]
+    for r in result["suites"] + [result["pooled"]]:
+        table.append((
+            r["group"], str(r["episodes"]), f"{r['success_a_pct']:.2f}", f"{r['success_b_pct']:.2f}",
+            f"{r['diff_pp']:+.2f}", str(r["b_only_a"]), str(r["c_only_b"]), f"{r['p_value']:.4f}",
+            "holds" if r["retention_holds"] else "fails",
+        ))
+    widths = [max(len(row[i]) for row in table) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
+    lines.append(f"A = {result['a']}\nB = {result['b']}\nretention criterion: B drops at most "
+                 f"{result['max_drop_pp']:g} pp pooled -> {'holds' if result['retention_holds'] else 'fails'}")
+    if result["errors_a"] or result["errors_b"]:
+        lines.append(f"warning: episodes recorded as errors count as failures (A: {result['errors_a']}, "
+                     f"B: {result['errors_b']})")
+    return "\n".join(lines)

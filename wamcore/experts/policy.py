@@ -1,0 +1,580 @@
+"""Scripted experts for LIBERO that plan from privileged simulator state.
+
+The expert reads the task goal (BDDL goal predicates) and object poses from
+``ObservationBatch.privileged`` (made by :func:`wamcore.experts.privileged.extract`) and
+drives robosuite's OSC_POSE delta controller: action = (dx, dy, dz, drx, dry, drz, grip),
+each in [-1, 1]; the controller scales position by 0.05 m and rotation by 0.5 rad
+(world-frame axis-angle) per unit; grip -1 opens, +1 closes.
+
+Each episode runs a state machine of skills (pick-and-place, ...), each a list of
+phases (move to a pose, close/open the gripper). A chunk of ``horizon`` actions is
+planned by rolling the phases forward on a predicted end-effector track; the next
+``predict`` works out from ``obs.steps`` how many of those actions were executed and
+re-anchors on the measured state. Every skill ends with release and retreat, so the
+motion finishes cleanly even when the goal predicate fires earlier.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+EXTRACTOR = "wamcore.experts.privileged:extract"
+
+# Measured on LIBERO (robosuite 1.4 OSC_POSE, kp=150, 20 Hz): end-effector travel per
+# step per unit action, used to predict the track inside a chunk.
+ROT_PER_UNIT = 0.06  # rad / step
+POS_SCALE = 0.05  # m per unit action: the OSC goal offset
+# The arm tracks the OSC goal like a critically damped spring (kp = 150 per unit mass);
+# predicting that lag and momentum keeps chunks from overshooting.
+KP = 150.0
+KD = 2.0 * math.sqrt(KP)
+CONTROL_DT, SUBSTEPS = 0.05, 25
+
+
+def _predict_step(pos: np.ndarray, vel: np.ndarray, a_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    goal = pos + POS_SCALE * a_pos
+    dt = CONTROL_DT / SUBSTEPS
+    x, v = pos.copy(), vel.copy()
+    for _ in range(SUBSTEPS):
+        v = v + (KP * (goal - x) - KD * v) * dt
+        x = x + v * dt
+    return x, v
+OPEN, CLOSE = -1.0, 1.0
+
+# Goal predicates this expert plans for. Anything else makes the episode "unsupported".
+SUPPORTED_PREDICATES = ("on", "in")
+
+# Status strings returned by ScriptedExpert.status().
+RUNNING, DONE, UNSUPPORTED, FAILED = "running", "done", "unsupported", "failed"
+
+
+class UnsupportedTask(Exception):
+    """The goal needs a skill this expert does not have."""
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    cos = float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
+    ang = math.acos(cos)
+    if ang < 1e-6:
+        return np.zeros(3)
+    if math.pi - ang < 1e-4:
+        # Near 180 degrees: axis from the diagonal.
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        k = int(np.argmax(axis))
+        sign = np.sign(r[k] + r[:, k])
+        sign[k] = 1.0
+        axis = axis * np.where(sign == 0, 1.0, sign)
+        return axis / np.linalg.norm(axis) * ang
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w / (2.0 * math.sin(ang)) * ang
+
+
+def _expmap(v: np.ndarray) -> np.ndarray:
+    ang = float(np.linalg.norm(v))
+    if ang < 1e-9:
+        return np.eye(3)
+    k = v / ang
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(ang) * kx + (1 - math.cos(ang)) * kx @ kx
+
+
+def _down_mat(yaw: float) -> np.ndarray:
+    """Gripper pointing down with its finger (closing) axis at ``yaw`` in the xy plane."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _yaw_of(mat: np.ndarray) -> float:
+    return math.atan2(mat[1, 0], mat[0, 0])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _closest_yaw(yaw: float, ref: float) -> float:
+    """The yaw equivalent to ``yaw`` modulo pi (the gripper is symmetric) nearest ``ref``."""
+    best = yaw
+    for k in range(-2, 3):
+        cand = yaw + k * math.pi
+        if abs(_wrap(cand - ref)) < abs(_wrap(best - ref)):
+            best = cand
+    return ref + _wrap(best - ref)
+
+
+@dataclass
+class Box:
+    """World-frame view of a body: position, rotation, and its collision box."""
+
+    pos: np.ndarray
+    mat: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @property
+    def center(self) -> np.ndarray:
+        return self.pos + self.mat @ ((self.lo + self.hi) / 2)
+
+    @property
+    def half(self) -> np.ndarray:
+        return np.abs(self.mat) @ ((self.hi - self.lo) / 2)
+
+    @property
+    def top(self) -> float:
+        return float(self.center[2] + self.half[2])
+
+    @property
+    def bottom(self) -> float:
+        return float(self.center[2] - self.half[2])
+
+    def horizontal_axes(self) -> list[tuple[np.ndarray, float]]:
+        """Body axes lying (mostly) horizontal, with the body's half extent along each."""
+        half_local = (self.hi - self.lo) / 2
+        out = []
+        for i in range(3):
+            ax = self.mat[:, i]
+            if abs(ax[2]) < 0.7:
+                d = ax[:2] / (np.linalg.norm(ax[:2]) + 1e-9)
+                out.append((d, float(half_local[i])))
+        return out
+
+
+def _box(priv: dict[str, Any], name: str) -> Box:
+    b = priv["bodies"][name]
+    return Box(np.asarray(b["pos"]), np.asarray(b["mat"]), np.asarray(b["bbox_lo"]),
+               np.asarray(b["bbox_hi"]))
+
+
+# ----------------------------------------------------------------------------- phases
+
+
+@dataclass
+class Phase:
+    """One segment of a skill.
+
+    ``target(priv, mem)`` returns (position, yaw) for a move; ``grip`` is the gripper
+    command held during the phase; ``steps`` makes it a timed phase (gripper actuation,
+    settling); ``tol`` ends a move when the end effector is that close.
+    """
+
+    name: str
+    grip: float
+    target: Callable[[dict[str, Any], dict[str, Any]], tuple[np.ndarray, float]] | None = None
+    steps: int = 0
+    tol: float = 0.01
+    speed: float = 1.0
+    on_enter: Callable[[dict[str, Any], dict[str, Any]], None] | None = None
+    check: Callable[[dict[str, Any], dict[str, Any]], str | None] | None = None
+    # Precise moves end only when the measured pose (at a chunk start) is within tol;
+    # inside a chunk the predicted track merely holds there.
+    confirm: bool = False
+    # Ends the move when the arm has stopped short of the goal (object resting on a surface).
+    stall_ok: bool = False
+
+
+@dataclass
+class _Track:
+    """Internal state that is rolled forward action by action."""
+
+    skill: int = 0
+    phase: int = 0
+    count: int = 0  # steps spent in the phase
+    entered: bool = False
+    measured: bool = False  # pos/mat are the measured pose (chunk start), not predicted
+    pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    mat: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def copy(self) -> "_Track":
+        return _Track(self.skill, self.phase, self.count, self.entered, self.measured,
+                      self.pos.copy(), self.vel.copy(), self.mat.copy())
+
+
+# ----------------------------------------------------------------------------- skills
+
+
+def _grasp_plan(priv: dict[str, Any], obj: str) -> dict[str, Any]:
+    """Where and how to grasp ``obj`` from above: eef position, yaw, closing direction."""
+    box = _box(priv, obj)
+    eef_yaw = _yaw_of(np.asarray(priv["eef_mat"]))
+    axes = box.horizontal_axes()
+    if not axes:  # degenerate: use world axes
+        axes = [(np.array([1.0, 0.0]), float(box.half[0])), (np.array([0.0, 1.0]), float(box.half[1]))]
+    axes.sort(key=lambda a: a[1])
+    narrow_dir, narrow_half = axes[0]
+    c = box.center
+    height = box.top - box.bottom
+    if narrow_half <= 0.037:
+        # Fits between the fingers (max opening ~0.08 m): grasp across the narrow side.
+        yaw = math.atan2(narrow_dir[1], narrow_dir[0])
+        depth = min(0.03, 0.5 * height)
+        z = max(box.top - depth, box.bottom + 0.012)
+        xy = c[:2]
+    else:
+        # Too wide (bowls, plates, mugs): grasp the rim wall, fingers across it radially.
+        radius = narrow_half
+        base = np.asarray(priv["eef_pos"])[:2]
+        best = None
+        for ang in np.linspace(0, 2 * math.pi, 16, endpoint=False):
+            u = np.array([math.cos(ang), math.sin(ang)])
+            p = c[:2] + u * (radius - 0.012)
+            cost = _clearance_cost(priv, obj, p) + 0.3 * np.linalg.norm(p - base)
+            # Prefer keeping the current wrist yaw.
+            cost += 0.05 * abs(_wrap(_closest_yaw(ang, eef_yaw) - eef_yaw))
+            if best is None or cost < best[0]:
+                best = (cost, p, ang)
+        _, xy, yaw = best
+        z = box.top - 0.02
+    yaw = _closest_yaw(yaw, eef_yaw)
+    return {"xy": np.asarray(xy, dtype=np.float64), "z": float(z), "yaw": float(yaw)}
+
+
+def _clearance_cost(priv: dict[str, Any], obj: str, p: np.ndarray) -> float:
+    """Penalty for a grasp point near other bodies (finger collisions)."""
+    cost = 0.0
+    for name in priv["bodies"]:
+        if name == obj:
+            continue
+        b = _box(priv, name)
+        d = np.maximum(np.abs(p - b.center[:2]) - b.half[:2], 0.0)
+        dist = float(np.linalg.norm(d))
+        if dist < 0.06:
+            cost += (0.06 - dist) * 10.0
+    return cost
+
+
+def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[str, Any]:
+    """Where the held object's centre (xy) and bottom (z) should go."""
+    if target in priv["bodies"]:
+        tb = _box(priv, target)
+        xy = np.asarray(priv["bodies"][target]["pos"])[:2]
+        return {"xy": xy, "bottom": tb.top + 0.01, "top": tb.top}
+    if target in priv["sites"]:
+        s = priv["sites"][target]
+        pos, size = np.asarray(s["pos"]), np.asarray(s["size"])
+        half = np.abs(np.asarray(s["mat"])) @ size
+        if pred == "in" and not s["is_zone"]:
+            # Containment box: drop with the object's centre low inside it.
+            top = pos[2] + half[2]
+            parent = s["parent"]
+            if parent in priv["bodies"]:
+                top = max(top, _box(priv, parent).top)
+            return {"xy": pos[:2], "bottom": pos[2] - half[2] + 0.03, "top": top,
+                    "center_z_max": pos[2] + half[2] - 0.01}
+        return {"xy": pos[:2], "bottom": pos[2] + half[2] + 0.01, "top": pos[2] + half[2]}
+    raise UnsupportedTask(f"goal target {target!r} is neither a body nor a site")
+
+
+def _path_top(priv: dict[str, Any], exclude: str, a: np.ndarray, b: np.ndarray, margin: float) -> float:
+    """Highest body top within ``margin`` of the xy segment a-b."""
+    top = -np.inf
+    ab = b - a
+    n = float(ab @ ab)
+    for name in priv["bodies"]:
+        if name == exclude:
+            continue
+        box = _box(priv, name)
+        c = box.center[:2]
+        t = 0.0 if n < 1e-12 else float(np.clip((c - a) @ ab / n, 0.0, 1.0))
+        q = a + t * ab
+        d = np.maximum(np.abs(q - c) - box.half[:2], 0.0)
+        if float(np.linalg.norm(d)) < margin:
+            top = max(top, box.top)
+    return float(top)
+
+
+def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
+    """Approach above, descend, grasp, lift, carry, lower, release, retreat."""
+
+    def enter_approach(priv, mem):
+        mem["grasp"] = _grasp_plan(priv, obj)
+        mem["obj_z0"] = _box(priv, obj).bottom
+
+    def above(priv, mem):
+        g = mem["grasp"]
+        box = _box(priv, obj)
+        z = max(box.top + 0.08, g["z"] + 0.1)
+        return np.array([g["xy"][0], g["xy"][1], z]), g["yaw"]
+
+    def rise(priv, mem):
+        # Lift straight up first when low, so the move does not sweep the scene.
+        eef = np.asarray(priv["eef_pos"])
+        g = mem["grasp"]
+        z = max(float(eef[2]), _path_top(priv, "", eef[:2], g["xy"], 0.06) + 0.08, _box(priv, obj).top + 0.08)
+        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+
+    def descend(priv, mem):
+        g = mem["grasp"]
+        return np.array([g["xy"][0], g["xy"][1], g["z"]]), g["yaw"]
+
+    def enter_lift(priv, mem):
+        box = _box(priv, obj)
+        eef = np.asarray(priv["eef_pos"])
+        spec = _place_spec(priv, obj, pred, target)
+        mem["place"] = spec
+        clear = max(_path_top(priv, obj, box.center[:2], spec["xy"], 0.10), spec["top"])
+        # Object bottom clears everything on the way by 4 cm.
+        mem["carry_z"] = float(eef[2] + max(clear + 0.05 - box.bottom, 0.10))
+        mem["lift_xy"] = eef[:2].copy()
+        mem["lift_z0"] = float(eef[2])
+        mem["yaw_hold"] = _yaw_of(np.asarray(priv["eef_mat"]))
+
+    def lift(priv, mem):
+        return np.array([mem["lift_xy"][0], mem["lift_xy"][1], mem["carry_z"]]), mem["yaw_hold"]
+
+    def check_lift(priv, mem):
+        # Once the gripper has risen, the object must have come up with it.
+        if float(priv["eef_pos"][2]) < mem["lift_z0"] + 0.05:
+            return None
+        if _box(priv, obj).bottom < mem["obj_z0"] + 0.025:
+            return "regrasp"
+        return None
+
+    def _eef_target_for(priv, mem, bottom_z):
+        box = _box(priv, obj)
+        eef = np.asarray(priv["eef_pos"])
+        off = eef - np.array([box.center[0], box.center[1], box.bottom])
+        spec = mem["place"]
+        return np.array([spec["xy"][0] + off[0], spec["xy"][1] + off[1], bottom_z + off[2]])
+
+    def carry(priv, mem):
+        t = _eef_target_for(priv, mem, 0.0)
+        return np.array([t[0], t[1], mem["carry_z"]]), mem["yaw_hold"]
+
+    def lower(priv, mem):
+        spec = mem["place"]
+        return _eef_target_for(priv, mem, spec["bottom"]), mem["yaw_hold"]
+
+    def retreat(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        if "retreat" not in mem:
+            mem["retreat"] = np.array([eef[0], eef[1], eef[2] + 0.10])
+        return mem["retreat"], mem["yaw_hold"]
+
+    return [
+        Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
+        Phase("approach", OPEN, above, tol=0.012, confirm=True),
+        Phase("descend", OPEN, descend, tol=0.006, speed=0.6, confirm=True),
+        Phase("grasp", CLOSE, None, steps=14),
+        Phase("lift", CLOSE, lift, tol=0.02, on_enter=enter_lift, check=check_lift),
+        Phase("carry", CLOSE, carry, tol=0.012, confirm=True),
+        Phase("lower", CLOSE, lower, tol=0.008, speed=0.5, confirm=True, stall_ok=True),
+        Phase("release", OPEN, None, steps=10),
+        Phase("retreat", OPEN, retreat, tol=0.02),
+    ]
+
+
+def plan_task(goal: list[list[str]], priv: dict[str, Any]) -> list[tuple[str, list[Phase]]]:
+    """Skill sequence for a conjunction of goal predicates; raises UnsupportedTask."""
+    skills = []
+    for g in goal:
+        pred = g[0].lower()
+        if pred not in SUPPORTED_PREDICATES:
+            raise UnsupportedTask(f"goal predicate ({' '.join(g)}) has no scripted skill")
+        obj, target = g[1], g[2]
+        if obj not in priv["bodies"] or priv["bodies"][obj]["is_fixture"]:
+            raise UnsupportedTask(f"({' '.join(g)}): {obj!r} is not a movable object")
+        if target in priv["sites"] and priv["sites"][target]["joint_qpos"].size:
+            raise UnsupportedTask(f"({' '.join(g)}): target inside an articulated fixture")
+        skills.append((f"{pred}({obj},{target})", pick_place(obj, pred, target)))
+    return skills
+
+
+# ----------------------------------------------------------------------------- episode
+
+
+class _Episode:
+    def __init__(self, horizon: int):
+        self.horizon = horizon
+        self.skills: list[tuple[str, list[Phase]]] | None = None
+        self.mem: list[dict[str, Any]] = []
+        self.status = RUNNING
+        self.reason = ""
+        self.track = _Track()
+        self.planned: list[_Track] = []  # track after each planned action
+        self.last_step: int | None = None
+        self.retries = 0
+        self.skill_log: list[str] = []
+
+    # -- bookkeeping
+
+    def _sync(self, priv: dict[str, Any], step: int) -> None:
+        """Adopt the planned internal state for the actions actually executed."""
+        if self.last_step is not None and self.planned:
+            k = int(np.clip(step - self.last_step, 0, len(self.planned)))
+            if k > 0:
+                self.track = self.planned[k - 1].copy()
+        self.track.pos = np.asarray(priv["eef_pos"], dtype=np.float64).copy()
+        self.track.mat = np.asarray(priv["eef_mat"], dtype=np.float64).copy()
+        self.track.vel = np.asarray(priv.get("eef_vel", np.zeros(3)), dtype=np.float64).copy()
+        self.track.measured = True
+        self.last_step = step
+
+    def _phase(self, t: _Track) -> Phase | None:
+        if self.skills is None or t.skill >= len(self.skills):
+            return None
+        return self.skills[t.skill][1][t.phase]
+
+    def _advance(self, t: _Track) -> None:
+        phases = self.skills[t.skill][1]
+        t.phase += 1
+        t.count = 0
+        t.entered = False
+        if t.phase >= len(phases):
+            t.skill += 1
+            t.phase = 0
+
+    # -- planning
+
+    def plan(self, priv: dict[str, Any], step: int) -> np.ndarray:
+        out = np.zeros((self.horizon, 7), dtype=np.float32)
+        out[:, 6] = OPEN
+        if self.skills is None and self.status == RUNNING:
+            try:
+                self.skills = plan_task(priv["goal"], priv)
+                self.mem = [{} for _ in self.skills]
+            except UnsupportedTask as exc:
+                self.status, self.reason = UNSUPPORTED, str(exc)
+        if self.status in (UNSUPPORTED, FAILED):
+            return out  # hold still, gripper open
+        self._sync(priv, step)
+        t = self.track
+        # Measured-state checks happen only here, at a chunk start.
+        ph = self._phase(t)
+        if ph is not None and ph.check is not None and t.entered:
+            verdict = ph.check(priv, self.mem[t.skill])
+            if verdict == "regrasp":
+                self.retries += 1
+                if self.retries > 2:
+                    self.status, self.reason = FAILED, "grasp failed three times"
+                    return out
+                t.phase, t.count, t.entered = 0, 0, False
+                self.mem[t.skill] = {}
+        self.planned = []
+        for h in range(self.horizon):
+            out[h] = self._act(t, priv)
+            self.planned.append(t.copy())
+        if self._phase(t) is None and self.status == RUNNING:
+            self.status = DONE
+        return out
+
+    def _act(self, t: _Track, priv: dict[str, Any]) -> np.ndarray:
+        """One action from the rolled-forward state; mutates ``t``."""
+        a = np.zeros(7, dtype=np.float32)
+        a[6] = OPEN
+        for _ in range(64):  # phases that finish immediately fall through to the next
+            ph = self._phase(t)
+            if ph is None:
+                return a
+            mem = self.mem[t.skill]
+            # Targets are computed from the measured snapshot (consistent object and
+            # gripper poses); only the error below uses the predicted track.
+            view = priv
+            if not t.entered:
+                if ph.on_enter is not None:
+                    ph.on_enter(view, mem)
+                t.entered = True
+            a[6] = ph.grip
+            if ph.target is None:
+                if t.count >= ph.steps:
+                    self._advance(t)
+                    continue
+                t.count += 1
+                return a
+            goal_pos, goal_yaw = ph.target(view, mem)
+            err = goal_pos - t.pos
+            rot_err = _rotvec(_down_mat(goal_yaw) @ t.mat.T)
+            reached = (np.linalg.norm(err) < ph.tol and np.linalg.norm(rot_err) < 0.08
+                       and (not ph.confirm or np.linalg.norm(t.vel) < 0.05))
+            stalled = (ph.stall_ok and t.measured and t.count > 12
+                       and np.linalg.norm(t.vel) < 0.01)
+            if (reached and (not ph.confirm or t.measured)) or stalled:
+                self._advance(t)
+                continue
+            t.measured = False
+            t.count += 1
+            # Proportional velocity command: full speed beyond ~4 cm, slowing near the goal.
+            vel = np.clip(err * 20.0, -ph.speed, ph.speed)
+            n = np.linalg.norm(vel)
+            if n > ph.speed:
+                vel *= ph.speed / n
+            w = np.clip(rot_err * 4.0, -1.0, 1.0)
+            a[:3], a[3:6] = vel, w
+            t.pos, t.vel = _predict_step(t.pos, t.vel, vel)
+            t.mat = _expmap(w * ROT_PER_UNIT) @ t.mat
+            # A move that runs too long is stuck against something: start the skill over.
+            if t.count > 60 and ph.name in ("approach", "descend"):
+                t.phase, t.count, t.entered = 0, 0, False
+                self.mem[t.skill].clear()
+            elif t.count > 200:
+                self._advance(t)
+            return a
+        return a
+
+
+# ----------------------------------------------------------------------------- policy
+
+
+class ScriptedExpert:
+    """ActionChunkPolicy that solves LIBERO pick-and-place goals from privileged state."""
+
+    def __init__(self, horizon: int = 8, name: str = "scripted_expert"):
+        if not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon: expected a positive int, got {horizon!r}")
+        self.horizon = horizon
+        self.name = name
+        self._episodes: dict[str, _Episode] = {}
+
+    def metadata(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "action_dim": 7,
+            "horizon": self.horizon,
+            "privileged_extractor": EXTRACTOR,
+            "gripper_convention": "-1 open, +1 close",
+            "supported_predicates": list(SUPPORTED_PREDICATES),
+        }
+
+    def reset(self, episode_ids: list[str]) -> None:
+        for eid in episode_ids:
+            self._episodes[eid] = _Episode(self.horizon)
+
+    def status(self, episode_id: str) -> dict[str, Any]:
+        """``{"status": running|done|unsupported|failed, "reason": str, "skill": str}``."""
+        ep = self._episodes.get(episode_id)
+        if ep is None:
+            raise KeyError(f"episode_id {episode_id!r}: not reset on this policy")
+        skill = ""
+        if ep.skills is not None and ep.track.skill < len(ep.skills):
+            skill = f"{ep.skills[ep.track.skill][0]}:{ep.skills[ep.track.skill][1][ep.track.phase].name}"
+        return {"status": ep.status, "reason": ep.reason, "skill": skill, "retries": ep.retries}
+
+    def predict(self, obs: Any) -> np.ndarray:
+        priv = getattr(obs, "privileged", None)
+        b = len(obs.episode_ids)
+        if priv is None or len(priv) != b:
+            raise ValueError(
+                "obs.privileged: expected one dict per episode from "
+                f"{EXTRACTOR} (set by the harness from metadata()['privileged_extractor']), "
+                f"got {None if priv is None else len(priv)} for batch size {b}"
+            )
+        out = np.zeros((b, self.horizon, 7), dtype=np.float32)
+        for i, eid in enumerate(obs.episode_ids):
+            ep = self._episodes.get(eid)
+            if ep is None:
+                ep = self._episodes[eid] = _Episode(self.horizon)
+            out[i] = ep.plan(priv[i], int(np.asarray(obs.steps)[i]))
+        return np.clip(out, -1.0, 1.0)
+
+
+def make_expert_policy(**kwargs: Any) -> ScriptedExpert:
+    """Factory: ``make_expert_policy(horizon=8)``."""
+    return ScriptedExpert(**kwargs)

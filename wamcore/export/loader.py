@@ -1,0 +1,120 @@
+"""The production loader: an export folder -> (inference policy, normaliser).
+
+Everything is checked before anything is returned: the manifest, the SHA-256 of every file
+and every tensor, the exact key set, shapes and dtypes against the inference build. Any
+mismatch is an :class:`ExportError` naming the file and key.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import torch
+from torch import nn
+
+from wamcore.data.normalize import NormalizationError, Normalizer
+from wamcore.export.manifest import (
+    CONFIG_FILE, FORMAT, MANIFEST_FILE, MODEL_FILE, NORM_FILE, ExportError, Manifest, architecture_sha256,
+    dtype_name, file_sha256, read_json, read_safetensors, tensor_sha256,
+)
+from wamcore.policy.config import ConfigError, PolicyConfig
+
+InferenceBuilder = Callable[[PolicyConfig, list[str]], nn.Module]
+
+
+def read_manifest(folder: str | Path) -> Manifest:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ExportError(f"{folder}: export folder not found")
+    path = folder / MANIFEST_FILE
+    return Manifest.from_json(read_json(path), source=str(path))
+
+
+def check_tensors(folder: Path, manifest: Manifest, tensors: dict[str, torch.Tensor]) -> None:
+    """The file holds exactly the manifest's tensors, each with its shape, dtype and hash."""
+    path = folder / MODEL_FILE
+    missing = sorted(set(manifest.tensors) - set(tensors))
+    extra = sorted(set(tensors) - set(manifest.tensors))
+    if missing:
+        raise ExportError(f"{path}: missing key {missing[0]!r} listed in {MANIFEST_FILE}"
+                          + (f" (and {len(missing) - 1} more: {missing[1:5]})" if len(missing) > 1 else ""))
+    if extra:
+        raise ExportError(f"{path}: unexpected key {extra[0]!r} not listed in {MANIFEST_FILE}"
+                          + (f" (and {len(extra) - 1} more: {extra[1:5]})" if len(extra) > 1 else ""))
+    for k, entry in manifest.tensors.items():
+        t = tensors[k]
+        if list(t.shape) != entry.shape or dtype_name(t.dtype) != entry.dtype:
+            raise ExportError(f"{path}: key {k!r} is {dtype_name(t.dtype)} {list(t.shape)}, "
+                              f"{MANIFEST_FILE} says {entry.dtype} {entry.shape}")
+        if tensor_sha256(t) != entry.sha256:
+            raise ExportError(f"{path}: key {k!r} does not match its SHA-256 in {MANIFEST_FILE} (tampered or corrupted)")
+
+
+def load_export(path: str | Path, device: str | torch.device = "cpu",
+                build: InferenceBuilder | None = None) -> tuple[nn.Module, Normalizer]:
+    """The inference-only policy of an export folder, loaded strictly, and its normaliser.
+
+    ``build(config, pruned_modules)`` makes the module to load into (default:
+    :class:`wamcore.export.inference.InferencePolicy`).
+    """
+    from wamcore.export.inference import build_inference_policy
+
+    folder = Path(path)
+    manifest = read_manifest(folder)
+    for name in (CONFIG_FILE, NORM_FILE, MODEL_FILE):
+        if name not in manifest.files:
+            raise ExportError(f"{folder / MANIFEST_FILE}: field 'files' lacks {name!r}")
+    for name in (CONFIG_FILE, NORM_FILE):
+        p = folder / name
+        if not p.is_file():
+            raise ExportError(f"{p}: file not found")
+        if file_sha256(p) != manifest.files[name].sha256:
+            raise ExportError(f"{p}: SHA-256 differs from {MANIFEST_FILE} (the file was changed after export)")
+    cfg_file = read_json(folder / CONFIG_FILE)
+    if cfg_file.get("format") != FORMAT or "policy" not in cfg_file:
+        raise ExportError(f"{folder / CONFIG_FILE}: not a deploy export config (field 'format' / 'policy')")
+    try:
+        config = PolicyConfig.from_dict(cfg_file["policy"], source=str(folder / CONFIG_FILE))
+        normalizer = Normalizer.from_json(read_json(folder / NORM_FILE), source=str(folder / NORM_FILE))
+    except (ConfigError, NormalizationError) as exc:
+        raise ExportError(str(exc)) from exc
+
+    tensors = read_safetensors(folder / MODEL_FILE)
+    check_tensors(folder, manifest, tensors)
+    if file_sha256(folder / MODEL_FILE) != manifest.files[MODEL_FILE].sha256:
+        raise ExportError(f"{folder / MODEL_FILE}: SHA-256 differs from {MANIFEST_FILE} (header or metadata changed)")
+
+    policy = (build or build_inference_policy)(config, list(manifest.pruned_modules))
+    own = policy.state_dict()
+    given = dict(tensors)
+    pruned = list(manifest.pruned_modules)
+    for k, entry in manifest.removed.items():
+        # an alias outside the pruned modules is a second path the inference build must have
+        if entry.kind == "alias" and not any(k == p or k.startswith(p + ".") for p in pruned):
+            if entry.twin not in tensors:
+                raise ExportError(f"{folder / MANIFEST_FILE}: alias {k!r} names twin {entry.twin!r}, "
+                                  f"which is not in {MODEL_FILE}")
+            given[k] = tensors[entry.twin]
+    missing = sorted(set(own) - set(given))
+    unexpected = sorted(set(given) - set(own))
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"the inference build needs keys {missing[:5]} ({len(missing)}) that the export lacks")
+        if unexpected:
+            parts.append(f"the export has keys {unexpected[:5]} ({len(unexpected)}) this architecture does not")
+        raise ExportError(f"{folder / MODEL_FILE}: export from another architecture: {'; '.join(parts)}")
+    for k, t in own.items():
+        if tuple(given[k].shape) != tuple(t.shape) or given[k].dtype != t.dtype:
+            raise ExportError(f"{folder / MODEL_FILE}: key {k!r} is {given[k].dtype} {tuple(given[k].shape)}, "
+                              f"the inference build expects {t.dtype} {tuple(t.shape)}")
+    if architecture_sha256(own) != manifest.architecture_sha256:
+        raise ExportError(f"{folder / MANIFEST_FILE}: field 'architecture_sha256' does not match the inference build "
+                          f"of {folder / CONFIG_FILE}")
+    policy.load_state_dict(given, strict=True)
+    policy.normalizer = normalizer
+    return policy.to(device).eval(), normalizer
+
+
+__all__ = ["check_tensors", "load_export", "read_manifest"]
