@@ -240,7 +240,7 @@ class BackboneAdapter(nn.Module):
             if not hit:
                 raise SpecError(f"{self.name}: parameter {n!r} belongs to no freeze group")
             members[hit[0]].append(n)
-        return {g: m for g, m in members.items() if m or g != "alignment"}
+        return {g: m for g, m in members.items() if m}  # e.g. no alignment group at identity
 
     def apply_freeze(self, freeze: FreezeSpec) -> dict[str, dict[str, int]]:
         """Set ``requires_grad`` from the spec; return per-group counts (for the log)."""

@@ -101,7 +101,7 @@ def test_gradient_reaches_context_and_visual():
     assert v.grad[:, :k].abs().sum() > 0 and v.grad[:, k:].abs().sum() > 0  # both h_t and h_hat
 
 
-def test_loss_is_masked_mean_over_valid_steps():
+def test_loss_is_per_sample_masked_mean():
     from wamcore.action import flow
 
     spec = _spec()
@@ -122,9 +122,11 @@ def test_loss_is_masked_mean_over_valid_steps():
     v = model(x_t, t, ctx.repeat_interleave(3, 0), vis.repeat_interleave(3, 0), state.repeat_interleave(3, 0))
     err = (v - (data - noise)).pow(2)
     m = mask.repeat_interleave(3, 0)
-    want = err[m].mean()
+    # each sample's mean over its valid steps, then the mean over samples
+    want = torch.stack([err[i][m[i]].mean() for i in range(len(err))]).mean()
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
     assert not torch.allclose(want, err.mean())  # the padded steps would have changed it
+    assert not torch.allclose(want, err[m].mean())  # pooling all valid steps weighs long samples more
 
 
 @pytest.mark.parametrize("noise_at", ["t0", "t1"])

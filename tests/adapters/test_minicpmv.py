@@ -158,18 +158,18 @@ def test_vocab_resize_keeps_original_rows_bitwise(adapter):
     emb = adapter.backbone.get_input_embeddings()
     assert isinstance(emb, PlaceholderEmbedding) and emb.num_embeddings == vocab + 2
     fresh = build_tiny_model().get_input_embeddings().weight
-    assert torch.equal(emb.full_weight()[:vocab], fresh)
-    assert "weight" not in dict(emb.named_parameters())  # checkpoint rows are a buffer
+    assert torch.equal(emb.weight[:vocab], fresh)
+    assert not list(emb.parameters())  # the whole table is a frozen buffer
     ids = torch.tensor([[0, 5, vocab - 1, vocab, vocab + 1]])
     rows = emb(ids)[0]
     assert torch.equal(rows[:3], fresh[[0, 5, vocab - 1]])
-    assert torch.equal(rows[3:], emb.placeholder_weight)
+    assert torch.equal(rows[3:], torch.zeros(2, emb.embedding_dim))
 
 
 def test_original_rows_unchanged_after_optimiser_step():
     a = MiniCPMVAdapter(MiniCPMVAdapter.tiny_spec())
-    counts = a.apply_freeze(FreezeSpec(groups={"token_embeddings": "trainable"}))
-    assert counts["token_embeddings"] == {"trainable": 2 * 32, "frozen": 0}
+    counts = a.apply_freeze(FreezeSpec())
+    assert "token_embeddings" not in counts  # nothing of the vocabulary is trainable
     emb = a.backbone.get_input_embeddings()
     before = emb.weight.clone()
     query_before = a.flow_queries.detach().clone()
@@ -177,7 +177,6 @@ def test_original_rows_unchanged_after_optimiser_step():
     out = a(_batch(["pick up the book", "b"]))
     loss = out.tokens.pow(2).mean()
     loss.backward()
-    assert emb.placeholder_weight.grad is not None
     opt.step()
     assert torch.equal(emb.weight, before)
     assert not torch.equal(a.flow_queries.detach(), query_before)  # the step did update something
@@ -185,17 +184,17 @@ def test_original_rows_unchanged_after_optimiser_step():
 
 def test_every_parameter_in_exactly_one_group(adapter):
     groups = adapter.parameter_groups()
-    assert {"vision_tower", "vision_merger", "language_model", "token_embeddings", "query_embeddings"} <= set(groups)
+    assert {"vision_tower", "vision_merger", "language_model", "query_embeddings"} <= set(groups)
     names = [n for ns in groups.values() for n in ns]
     assert sorted(names) == sorted(n for n, _ in adapter.named_parameters())
     assert any(".vit_merger." in n for n in groups["vision_tower"])
     assert all(n.startswith("backbone.merger.") for n in groups["vision_merger"])
-    assert groups["token_embeddings"] == ["backbone.language_model.embed_tokens.placeholder_weight"]
+    assert "token_embeddings" not in groups
 
 
 def test_freeze_vision_tower_sets_requires_grad():
     a = MiniCPMVAdapter(MiniCPMVAdapter.tiny_spec())
-    a.apply_freeze(FreezeSpec(groups={"vision_tower": "frozen", "token_embeddings": "frozen"}))
+    a.apply_freeze(FreezeSpec(groups={"vision_tower": "frozen"}))
     params = dict(a.named_parameters())
     assert not any(params[n].requires_grad for n in a.parameter_groups()["vision_tower"])
     assert all(params[n].requires_grad for n in a.parameter_groups()["language_model"])

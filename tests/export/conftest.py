@@ -12,16 +12,6 @@ from wamcore.policy.model import WorldActionPolicy
 from wamcore.policy.presets import tiny_policy_config
 
 
-@pytest.fixture(autouse=True)
-def _one_thread_seeded():
-    # tiny models: one thread is fastest and avoids contention on a shared machine
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="session")
 def exports(tmp_path_factory):
     """adapter -> (checkpoint folder, export folder), built once per session."""

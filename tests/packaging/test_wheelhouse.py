@@ -7,30 +7,13 @@ The fresh venv sees the base interpreter's heavy packages (torch, transformers, 
 
 import json
 import os
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
 import pytest
+from wheel_helpers import ROOT, build_wheels, fresh_venv, run
 
-ROOT = Path(__file__).resolve().parents[2]
 PROJECTS = {"wamcore": ROOT, **{f"wamcore-{n}": ROOT / "adapters" / n for n in ("qwen3vl", "qwen35", "minicpmv")}}
-
-
-def _base_python() -> str:
-    for name in ("python3", "python"):
-        cand = Path(sys.base_prefix) / "bin" / name
-        if cand.exists():
-            return str(cand)
-    raise RuntimeError(f"no interpreter found under {sys.base_prefix}")
-
-
-def _run(cmd, cwd, env=None) -> subprocess.CompletedProcess:
-    out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=env)
-    if out.returncode != 0:
-        raise AssertionError(f"{' '.join(map(str, cmd))} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
-    return out
 
 
 def _metadata(wheel: Path) -> str:
@@ -42,9 +25,7 @@ def _metadata(wheel: Path) -> str:
 @pytest.fixture(scope="module")
 def wheelhouse(tmp_path_factory) -> Path:
     house = tmp_path_factory.mktemp("wheelhouse")
-    for src in PROJECTS.values():
-        _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(house), str(src)],
-             cwd=house)
+    build_wheels(PROJECTS.values(), house)
     return house
 
 
@@ -60,23 +41,17 @@ def test_wheels_declare_the_extras(wheelhouse):
 
 
 def test_extra_installs_and_discovers_exactly_that_adapter(wheelhouse, tmp_path):
-    base = _base_python()
-    probe = _run([base, "-c", "import importlib.util as u; print(u.find_spec('wamcore') is None)"], cwd=tmp_path)
-    assert probe.stdout.strip() == "True", (
-        f"the base interpreter {base} already has wamcore installed; the wheelhouse test needs a base without it")
-    venv = tmp_path / "venv"
-    # without its own pip and setuptools, so the base's newer setuptools is not shadowed
-    _run([base, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], cwd=tmp_path)
-    py = venv / "bin" / "python"
-    _run([str(py), "-m", "pip", "install", "-q", "--no-index", "--find-links", str(wheelhouse), "wamcore[qwen35]"],
-         cwd=tmp_path)
+    py = fresh_venv(tmp_path)
+    venv = py.parents[1]
+    run([str(py), "-m", "pip", "install", "-q", "--no-index", "--find-links", str(wheelhouse), "wamcore[qwen35]"],
+        cwd=tmp_path)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "WAMCORE_ADAPTERS")}
-    listed = _run([str(venv / "bin" / "wamcore"), "adapters", "--json"], cwd=tmp_path, env=env)
+    listed = run([str(venv / "bin" / "wamcore"), "adapters", "--json"], cwd=tmp_path, env=env)
     got = json.loads(listed.stdout)
     assert [a["name"] for a in got["adapters"]] == ["qwen35"]
     assert got["adapters"][0]["distribution"] == "wamcore-qwen35"
     assert got["failures"] == []
-    freeze = _run([str(py), "-m", "pip", "list", "--format=json", "--local"], cwd=tmp_path, env=env)
+    freeze = run([str(py), "-m", "pip", "list", "--format=json", "--local"], cwd=tmp_path, env=env)
     local = {p["name"].lower() for p in json.loads(freeze.stdout)}
     assert {"wamcore", "wamcore-qwen35"} <= local
     assert not ({"wamcore-qwen3vl", "wamcore-minicpmv"} & local)

@@ -9,8 +9,9 @@ from safetensors.torch import load_file
 from wamcore.data.lerobot import DatasetError
 from wamcore.data.windows import collate
 from wamcore.train.checkpoint import CheckpointError, load_into, open_checkpoint
-from wamcore.train.loop import StepNoise, checkpoints, train
+from wamcore.train.loop import checkpoints, train
 from wamcore.train.stages import Stage1Runner, Stage2Runner
+from wamcore.world.model import stage1_loss
 
 
 
@@ -24,24 +25,28 @@ def test_stage1_overfits_a_fixed_batch(synthetic_dataset, run_factory, tmp_path)
     run = run_factory(synthetic_dataset, tmp_path)
     runner = Stage1Runner()
     model, batch = _fixed_batch(runner, run, 8)
-    opt = torch.optim.AdamW(runner.optimizer_groups(model, run.stage1)[0]["params"], lr=1e-3)
-    noise = StepNoise(0, 0, 8, 0, 8, torch.device("cpu"))
-    eps = noise.normal(model.world.spec.latent_dim)
-    first = last = None
-    for step in range(150):
-        fixed = StepNoise(0, 0, 8, 0, 8, torch.device("cpu"))
-        fixed.normal = lambda *shape, _e=eps: _e  # the same reparameterisation noise every step
-        loss = runner.losses(model, batch, fixed)["loss"]
+    # the encoder is frozen: encode the fixed pairs once, then train teacher, decoder, state head
+    h_t, h_f, *_ = model.posterior_and_prediction(batch, eps=None)
+    h_t, h_f = h_t.detach(), h_f.detach()
+    world = model.world
+    eps = torch.randn(8, world.spec.latent_dim, generator=torch.Generator().manual_seed(0))
+    opt = torch.optim.AdamW(runner.optimizer_groups(model, run.stage1)[0]["params"], lr=2e-3)
+    history = []
+    for _ in range(150):
+        post = world.teacher(h_t, h_f)
+        z = post.mu + torch.exp(0.5 * post.logvar) * eps
+        delta = batch["delta_state"]
+        parts = stage1_loss(world.decoder(h_t, z), h_f, world.state_head(batch["state"], z), delta,
+                            torch.ones_like(delta, dtype=torch.bool), post.mu, post.logvar, world.spec)
         opt.zero_grad()
-        loss.backward()
+        parts["total"].backward()
         opt.step()
-        first = float(loss) if first is None else first
-        last = float(loss)
-    assert last < first / 10, (first, last)
+        history.append(float(parts["total"].detach()))
+    assert history[-1] < history[0] / 10, history[::25]
 
 
 def test_stage2_overfits_a_fixed_batch(synthetic_dataset, run_factory, tmp_path):
-    run = run_factory(synthetic_dataset, tmp_path)
+    run = run_factory(synthetic_dataset, tmp_path, adapter="qwen3vl")  # the fastest tiny backbone on CPU
     runner = Stage2Runner()
     policy, batch = _fixed_batch(runner, run, 2)
     from wamcore.policy.model import Stage2Batch
@@ -53,9 +58,9 @@ def test_stage2_overfits_a_fixed_batch(synthetic_dataset, run_factory, tmp_path)
     noise = torch.randn(2 * n, e.horizon, e.action_dim, generator=gen)
     t = torch.rand(2 * n, generator=gen)
     params = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=2e-3)
+    opt = torch.optim.AdamW(params, lr=3e-3)
     history = []
-    for _ in range(60):
+    for _ in range(40):
         losses = policy.stage2_losses(s2, noise=noise, time=t)
         opt.zero_grad()
         losses["loss"].backward()

@@ -346,10 +346,59 @@ class QwenFamilyAdapter(BackboneAdapter):
             self.tokenizer = tiny_tokenizer()
             vc = model.config.vision_config
             self.image_processor = build_image_processor(vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size)
+        elif spec.weights == "random":
+            model = self._build_random(spec, dtype)
         else:
             model = self._load_pretrained(spec, dtype)
         self._check_consistency(model, spec)
         self.prompt_tokens = QwenPromptTokens.from_tokenizer(self.tokenizer)
+        return model
+
+    def _build_random(self, spec: BackboneSpec, dtype: torch.dtype):
+        """``model``'s architecture from its config alone, random weights seeded by
+        ``spec.seed`` (benchmarks, parameter accounting; works under ``torch.device("meta")``).
+
+        No hub vocabulary is reachable, so the prompt comes from the tiny byte-level
+        tokenizer. The embedding keeps the config's full ``vocab_size`` (so parameter counts
+        and compute match the real model); the config's special-token ids are pointed at the
+        tokenizer's ids, because the model locates image tokens by those ids.
+        """
+        import json
+        from pathlib import Path
+
+        from transformers import AutoConfig, AutoModel
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+        common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
+        config = AutoConfig.from_pretrained(spec.model, **common)
+        if config.model_type != self.model_type:
+            raise SpecError(
+                f"backbone.model={spec.model!r} is a {config.model_type!r} model; the {self.name!r} adapter "
+                f"expects model_type {self.model_type!r}"
+            )
+        self.tokenizer = tiny_tokenizer()
+        if len(self.tokenizer) > config.text_config.vocab_size:
+            raise SpecError(f"{spec.model}: vocab_size {config.text_config.vocab_size} is smaller than the "
+                            f"byte-level tokenizer ({len(self.tokenizer)} tokens)")
+        for key, tid in special_token_ids(self.tokenizer).items():
+            setattr(config, key, tid)
+        config.text_config.pad_token_id = self.tokenizer.pad_token_id
+        model = init_seeded(
+            lambda: AutoModel.from_config(config, dtype=dtype, attn_implementation=spec.attn_implementation),
+            spec.seed,
+        )
+        if type(model).__name__ != self.backbone_class:
+            raise SpecError(f"{spec.model}: config builds {type(model).__name__}, expected {self.backbone_class}")
+        pre = Path(spec.model) / "preprocessor_config.json"
+        if pre.is_file():
+            try:
+                json.loads(pre.read_text())
+            except json.JSONDecodeError as exc:
+                raise SpecError(f"{pre}: not valid JSON ({exc})") from exc
+            self.image_processor = Qwen2VLImageProcessorPil.from_pretrained(str(pre.parent))
+        else:
+            vc = config.vision_config
+            self.image_processor = build_image_processor(vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size)
         return model
 
     def _load_pretrained(self, spec: BackboneSpec, dtype: torch.dtype):

@@ -8,7 +8,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -30,6 +30,35 @@ MAX_ATTEMPTS = 2  # a crashed worker's episode is retried once
 
 
 @dataclass
+class RecordedEpisode:
+    """Every executed step of one finished episode, handed to ``run_eval``'s ``observer``.
+
+    Frame t is the observation action t was taken from: ``images[view]`` (T, S, S, 3) uint8 at
+    the spec's policy image size, upright as the policy saw them; ``state`` (T, 8) float32;
+    ``action`` (T, 7) float32 as sent to the env (clipped, gripper binarized per the spec).
+    ``success``: the goal predicate held at some step <= max_steps (``first_success_step``, -1
+    if never); ``steps`` counts every executed step, including those after the first success.
+    """
+
+    suite: str
+    task: int
+    task_name: str
+    episode: int
+    instruction: str
+    success: bool
+    steps: int
+    first_success_step: int
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    action: np.ndarray
+    policy_status: str = ""  # the policy's status(episode_id)["status"] at the end, if it reports one
+
+    @property
+    def key(self) -> str:
+        return f"{self.suite}/{self.task}/{self.episode}"
+
+
+@dataclass
 class _Job:
     suite: str
     task: int
@@ -39,6 +68,8 @@ class _Job:
     attempts: int = 0
     started: float = 0.0
     step: int = 0
+    instruction: str = ""
+    frames: list = field(default_factory=list, repr=False)  # recording: per-reply step batches
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -61,9 +92,10 @@ class _Worker:
 
 class _Pool:
     def __init__(self, n: int, spec: EvalSpec, extractor: str | None, extractor_kwargs: dict, video_dir: str | None,
-                 mujoco_gl: str):
+                 mujoco_gl: str, record_steps: bool = False, after_success_steps: int = 0):
         self.ctx = mp.get_context("spawn")  # a fresh process per rendering context; never fork a GL state
-        self.args = (spec.model_dump_json(), extractor, extractor_kwargs, video_dir, mujoco_gl)
+        self.args = (spec.model_dump_json(), extractor, extractor_kwargs, video_dir, mujoco_gl, record_steps,
+                     after_success_steps)
         self.workers = [self._spawn() for _ in range(n)]
 
     def _spawn(self) -> _Worker:
@@ -130,13 +162,31 @@ def run_eval(
     policy_info: dict[str, Any] | None = None,
     progress: bool = True,
     mujoco_gl: str = "egl",
+    observer: Callable[[RecordedEpisode], None] | None = None,
+    after_success_steps: int = 0,
+    stop_on_policy_done: bool = False,
+    skip_keys: set[tuple[str, int, int]] | None = None,
+    progress_desc: str = "LIBERO eval",
 ) -> dict[str, Any]:
     """Evaluate ``policy`` on every pending episode of ``spec`` (this shard), appending to ``out``.
 
-    Finished keys already in ``out`` are skipped. Returns the folder's summary.
+    Finished keys already in ``out`` (and ``skip_keys``) are skipped. Returns the folder's summary.
+
+    ``observer`` (demonstration recording) gets a :class:`RecordedEpisode` for every episode that
+    ends without an error, before its result line is written. With it, an episode goes on after
+    its first success for up to ``after_success_steps`` steps, ending earlier when
+    ``stop_on_policy_done`` and the policy's ``status(episode_id)["status"]`` is no longer
+    ``"running"`` (checked at each chunk boundary). Without an observer nothing changes.
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if after_success_steps < 0:
+        raise ValueError(f"after_success_steps must be >= 0, got {after_success_steps}")
+    if observer is not None and not spec.render_cameras:
+        raise EvalInputError("recording needs camera rendering, but the eval spec has render_cameras=false")
+    recording = observer is not None
+    status_fn = getattr(policy, "status", None) if recording else None
+    status_fn = status_fn if callable(status_fn) else None
     if video and not spec.render_cameras:
         raise EvalInputError("--video needs camera rendering, but the eval spec has render_cameras=false")
     out = Path(out)
@@ -148,7 +198,7 @@ def run_eval(
     max_steps = {s.name: s.max_steps for s in spec.suites}
     names = {(t.suite, t.task): t.name for t in tasks}
     keys = shard_keys(all_keys(spec, tasks), shard)
-    finished = {key_of(r) for r in read_records(out)}
+    finished = {key_of(r) for r in read_records(out)} | set(skip_keys or ())
     todo = deque(
         _Job(suite=k[0], task=k[1], task_name=names[(k[0], k[1])], episode=k[2], max_steps=max_steps[k[0]])
         for k in keys if k not in finished
@@ -166,16 +216,18 @@ def run_eval(
 
     from tqdm import tqdm
 
-    bar = tqdm(total=len(keys), initial=done_before, unit="ep", desc="LIBERO eval", disable=not progress,
+    bar = tqdm(total=len(keys), initial=done_before, unit="ep", desc=progress_desc, disable=not progress,
                dynamic_ncols=True)
     pool = None
 
-    def record(job: _Job, success: bool, steps: int, error: str | None) -> None:
+    def record(job: _Job, success: bool, steps: int, error: str | None, extra: dict | None = None) -> None:
         nonlocal successes, n_done
+        job.frames = []
         writer.append({
             "suite": job.suite, "task": job.task, "task_name": job.task_name, "episode": job.episode,
             "success": bool(success and not error), "steps": int(steps), "wall_s": round(time.time() - job.started, 3),
             "seed": spec.seed, "init_state": job.episode, "attempts": job.attempts + 1, "error": error,
+            **(extra or {}),
         })
         successes += int(bool(success and not error))
         n_done += 1
@@ -185,12 +237,12 @@ def run_eval(
     try:
         if todo:
             pool = _Pool(min(workers, len(todo)), spec, extractor, dict(meta.get("privileged_extractor_kwargs", {})),
-                         video_dir, mujoco_gl)
+                         video_dir, mujoco_gl, recording, after_success_steps)
         while pool is not None and (todo or any(w.job for w in pool.workers)):
             for w in pool.workers:
                 if w.job is None and todo:
                     w.job = _pick(todo, w)
-                    w.job.started, w.job.step = time.time(), 0
+                    w.job.started, w.job.step, w.job.frames = time.time(), 0, []
                     w.task_key, w.fresh = (w.job.suite, w.job.task), True
                     w.conn.send(("episode", {"suite": w.job.suite, "task": w.job.task, "episode": w.job.episode,
                                              "max_steps": w.job.max_steps}))
@@ -211,15 +263,28 @@ def run_eval(
                         record(job, False, job.step, f"worker process died (exit code {code}) on {MAX_ATTEMPTS} attempts")
                     continue
                 kind, payload = msg
+                if recording and kind in ("obs", "done"):
+                    w.job.frames.append(payload.pop("frames"))
                 if kind == "obs":
-                    w.obs = payload
                     w.job.step = payload["step"]
+                    w.job.instruction = payload["instruction"]
+                    if (recording and stop_on_policy_done and status_fn is not None and not w.fresh
+                            and payload["success_step"] is not None
+                            and _policy_status(status_fn, w.job.episode_id) not in ("", "running")):
+                        w.conn.send(("stop",))  # success seen and the policy has finished its motion
+                        continue
+                    w.obs = payload
                     if w.fresh:
                         new_ids.append(w.job.episode_id)
                         w.fresh = False
                     waiting.append(w)
                 elif kind == "done":
-                    record(w.job, payload["success"], payload["steps"], None)
+                    extra = None
+                    if recording:
+                        ep = _recorded(w.job, payload, _policy_status(status_fn, w.job.episode_id))
+                        observer(ep)
+                        extra = {"first_success_step": ep.first_success_step, "policy_status": ep.policy_status}
+                    record(w.job, payload["success"], payload["steps"], None, extra)
                     w.job = None
                 else:
                     record(w.job, False, w.job.step, f"worker error: {payload}")
@@ -233,6 +298,32 @@ def run_eval(
             pool.close()
         writer.close()
     return write_summary(out)
+
+
+def _policy_status(status_fn, episode_id: str) -> str:
+    """The policy's own episode status ("" when it reports none or cannot say)."""
+    if status_fn is None:
+        return ""
+    try:
+        st = status_fn(episode_id)
+    except KeyError:  # never reset on this policy
+        return ""
+    return str(st.get("status", "")) if isinstance(st, dict) else str(st)
+
+
+def _recorded(job: _Job, payload: dict, policy_status: str) -> RecordedEpisode:
+    parts = job.frames
+    views = list(parts[0]["images"]) if parts else []
+    success_step = payload.get("success_step")
+    return RecordedEpisode(
+        suite=job.suite, task=job.task, task_name=job.task_name, episode=job.episode, instruction=job.instruction,
+        success=bool(payload["success"]), steps=int(payload["steps"]),
+        first_success_step=-1 if success_step is None else int(success_step),
+        images={v: np.concatenate([p["images"][v] for p in parts]) for v in views},
+        state=np.concatenate([p["state"] for p in parts]) if parts else np.zeros((0, 8), np.float32),
+        action=np.concatenate([p["action"] for p in parts]) if parts else np.zeros((0, 7), np.float32),
+        policy_status=policy_status,
+    )
 
 
 def _policy_step(policy, spec: EvalSpec, waiting: list[_Worker], new_ids: list[str], record) -> None:

@@ -1,7 +1,15 @@
 """The environment worker: one process, one rendering context, one LIBERO env at a time.
 
 Protocol on the pipe (main -> worker): ``("episode", job)``, ``("act", actions[n, 7])``,
-``("close",)``. Replies: ``("obs", obs)``, ``("done", result)``, ``("error", message)``.
+``("stop",)``, ``("close",)``. Replies: ``("obs", obs)``, ``("done", result)``, ``("error", message)``.
+
+With ``record_steps`` (demonstration recording) every reply also carries ``"frames"``: the
+steps executed since the previous reply, each the observation the action was taken from
+(policy-size upright images, state) and the action as sent to the env. They are collected
+here, because the main process sees only one observation per chunk; each step's observation is
+resized once, and at a chunk boundary the policy gets that same image. After the
+first success the episode goes on for up to ``after_success_steps`` steps (release and
+retreat), ending earlier on ``("stop",)`` from the main process (the policy reports done).
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ def _make_extractor(ref: str | None, kwargs: dict[str, Any]) -> Callable | None:
 
 
 def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwargs: dict, video_dir: str | None,
-                mujoco_gl: str) -> None:
+                mujoco_gl: str, record_steps: bool = False, after_success_steps: int = 0) -> None:
     os.environ["MUJOCO_GL"] = mujoco_gl  # before anything imports mujoco
     import numpy as np
 
@@ -56,20 +64,53 @@ def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwarg
     job: dict = {}
     step = 0
     frames: list = []
+    first_success: int | None = None
+    current_view: tuple | None = None  # (images, state) of the observation the next action is taken from
+    executed: list = []  # record_steps: (images, state, action) since the last reply
 
-    def observe(obs: dict, first: bool) -> dict:
-        images, full = policy_images(obs, spec)
+    def observe(obs: dict, first: bool, cached: tuple | None = None) -> dict:
+        nonlocal current_view
+        if cached is not None:  # record_steps: this observation's images were made after the step
+            (images, state), full = cached, {}
+        else:
+            (images, full), state = policy_images(obs, spec), state_vector(obs)
         if first and video_dir is not None and full:
             frames.append(np.concatenate([full[v] for v in spec.cameras], axis=1))
         context = {"suite": job["suite"], "task": job["task"], "episode": job["episode"], "step": step}
         privileged = extractor(env.env, context) if extractor is not None else None  # env.env: LIBERO's OffScreenRenderEnv
-        return {"instruction": env.instruction, "images": images, "state": state_vector(obs), "step": step,
-                "privileged": privileged}
+        out = {"instruction": env.instruction, "images": images, "state": state, "step": step,
+               "privileged": privileged}
+        if record_steps:
+            current_view = (images, state)
+            out["frames"] = take_frames()
+            out["success_step"] = first_success
+        return out
+
+    def take_frames() -> dict:
+        nonlocal executed
+        views = list(spec.cameras) if spec.render_cameras else []
+        n = len(executed)
+        size = spec.policy_image_size
+        out = {"images": {v: np.stack([e[0][v] for e in executed]) if n else np.zeros((0, size, size, 3), np.uint8)
+                          for v in views},
+               "state": np.stack([e[1] for e in executed]).astype(np.float32) if n else np.zeros((0, 8), np.float32),
+               "action": np.stack([e[2] for e in executed]).astype(np.float32) if n else np.zeros((0, 7), np.float32)}
+        executed = []
+        return out
 
     def finish(success: bool) -> dict:
         if video_dir is not None and frames:
             write_mp4(os.path.join(video_dir, video_name(job["suite"], job["task"], job["episode"])), frames)
-        return {"success": success, "steps": step}
+        out = {"success": success, "steps": step}
+        if record_steps:
+            out["frames"] = take_frames()
+            out["success_step"] = first_success
+        return out
+
+    def over() -> bool:
+        if first_success is None:
+            return step >= job["max_steps"]
+        return step >= first_success + after_success_steps
 
     while True:
         try:
@@ -82,6 +123,7 @@ def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwarg
         try:
             if kind == "episode":
                 job, step, frames = msg[1], 0, []
+                first_success, current_view, executed = None, None, []
                 key = (job["suite"], job["task"])
                 if current != key:
                     if env is not None:
@@ -90,6 +132,26 @@ def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwarg
                     env, current = LiberoTaskEnv(spec, *key), key
                 obs = env.reset(job["episode"])
                 conn.send(("obs", observe(obs, first=True)))
+            elif kind == "act" and record_steps:
+                for a in msg[1]:
+                    sent = postprocess_action(a, spec)
+                    executed.append((current_view[0], current_view[1], sent))
+                    obs, _, done, _ = env.step(sent)
+                    step += 1
+                    if done and first_success is None and step <= job["max_steps"]:
+                        first_success = step
+                    images, full = policy_images(obs, spec)
+                    current_view = (images, state_vector(obs))
+                    if video_dir is not None and full:
+                        frames.append(np.concatenate([full[v] for v in spec.cameras], axis=1))
+                    if over():
+                        break
+                if over():
+                    conn.send(("done", finish(first_success is not None)))
+                else:
+                    conn.send(("obs", observe(obs, first=False, cached=current_view)))
+            elif kind == "stop":
+                conn.send(("done", finish(first_success is not None)))
             elif kind == "act":
                 done = False
                 for a in msg[1]:

@@ -192,17 +192,97 @@ class _Track:
     pos: np.ndarray = field(default_factory=lambda: np.zeros(3))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     mat: np.ndarray = field(default_factory=lambda: np.eye(3))
+    # Integral of the measured error while the arm rests short of a goal: far out or high up
+    # the OSC settles a few cm off, and a pure P command then never arrives.
+    integ: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def copy(self) -> "_Track":
         return _Track(self.skill, self.phase, self.count, self.entered, self.measured,
-                      self.pos.copy(), self.vel.copy(), self.mat.copy())
+                      self.pos.copy(), self.vel.copy(), self.mat.copy(), self.integ.copy())
 
 
 # ----------------------------------------------------------------------------- skills
 
 
-def _grasp_plan(priv: dict[str, Any], obj: str) -> dict[str, Any]:
-    """Where and how to grasp ``obj`` from above: eef position, yaw, closing direction."""
+# Panda hand with open fingers, around the grasp point (eef site between the pads), in the
+# frame (u: finger closing axis, v: across it, z): finger pads at u = +-0.045.
+_FINGER_U = (0.035, 0.045, 0.055)
+_FINGER_V = (-0.01, 0.0, 0.01)
+_FINGER_Z = (-0.012, 0.01, 0.035, 0.06)
+# Horizontal reach from the robot base beyond which the arm stalls with the gripper down
+# (measured: 0.75 m reached, 0.81 m not, at table height).
+MAX_REACH = 0.76
+MIN_REACH = 0.33  # closer in, the wrist cannot point down at table height
+
+
+def _obstacle_boxes(priv: dict[str, Any], exclude: str) -> np.ndarray:
+    rows = [np.asarray(b.get("geom_boxes", np.zeros((0, 6)))).reshape(-1, 6)
+            for n, b in priv["bodies"].items() if n != exclude]
+    return np.concatenate(rows) if rows else np.zeros((0, 6))
+
+
+def _finger_cost(boxes: np.ndarray, p: np.ndarray, z: float, u: np.ndarray, inner: bool) -> float:
+    """Collision penalty of the open fingers at grasp point (p, z) closing along ``u``.
+
+    ``inner`` also checks the finger on the -u side (false for rim grasps, where that finger
+    goes inside the object itself)."""
+    if boxes.size == 0:
+        return 0.0
+    v = np.array([-u[1], u[0]])
+    pts = []
+    for sgn in ((1.0, -1.0) if inner else (1.0,)):
+        for a in _FINGER_U:
+            for b in _FINGER_V:
+                xy = p + sgn * a * u + b * v
+                for dz in _FINGER_Z:
+                    pts.append((xy[0], xy[1], z + dz))
+    pts = np.asarray(pts)
+    lo, hi = boxes[None, :, :3], boxes[None, :, 3:]
+    d = np.maximum(np.maximum(lo - pts[:, None], pts[:, None] - hi), 0.0)
+    dist = np.linalg.norm(d, axis=-1).min(axis=1)
+    return float(np.sum(np.maximum(0.015 - dist, 0.0)) * 60.0)
+
+
+def _reach_cost(priv: dict[str, Any], p: np.ndarray) -> float:
+    base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+    r = float(np.linalg.norm(p - base))
+    return 20.0 * (max(r - MAX_REACH, 0.0) + max(MIN_REACH - r, 0.0))
+
+
+def _rim_point(priv: dict[str, Any], obj: str, ang: float, inset: float = 0.012) -> np.ndarray:
+    """World point on the rim of a wide open object (bowl, plate) on the side ``ang``.
+
+    Worked out in the body frame, so a tilted bowl gives the height of that side's rim."""
+    b = priv["bodies"][obj]
+    mat, pos = np.asarray(b["mat"]), np.asarray(b["pos"])
+    lo, hi = np.asarray(b["bbox_lo"]), np.asarray(b["bbox_hi"])
+    up = int(np.argmax(np.abs(mat[2])))
+    others = [i for i in range(3) if i != up]
+    radius = float(min((hi[i] - lo[i]) / 2 for i in others))
+    d = mat.T @ np.array([math.cos(ang), math.sin(ang), 0.0])
+    d[up] = 0.0
+    d /= np.linalg.norm(d) + 1e-9
+    pt = (lo + hi) / 2
+    pt[up] = hi[up] if mat[2, up] > 0 else lo[up]
+    pt = pt + d * (radius - inset)
+    return pos + mat @ pt
+
+
+def _base_center(priv: dict[str, Any], obj: str) -> np.ndarray:
+    """World point at the centre of the body's lowest face (its local up axis found from the pose)."""
+    b = priv["bodies"][obj]
+    mat, pos = np.asarray(b["mat"]), np.asarray(b["pos"])
+    lo, hi = np.asarray(b["bbox_lo"]), np.asarray(b["bbox_hi"])
+    up = int(np.argmax(np.abs(mat[2])))
+    pt = (lo + hi) / 2
+    pt[up] = lo[up] if mat[2, up] > 0 else hi[up]
+    return pos + mat @ pt
+
+
+def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = None) -> dict[str, Any]:
+    """Where and how to grasp ``obj`` from above: eef position, yaw, and for rim grasps the
+    side ``ang`` (so the point follows the object as it moves). ``banned`` sides (angles
+    where an earlier try stalled or missed) are avoided."""
     box = _box(priv, obj)
     eef_yaw = _yaw_of(np.asarray(priv["eef_mat"]))
     axes = box.horizontal_axes()
@@ -212,6 +292,7 @@ def _grasp_plan(priv: dict[str, Any], obj: str) -> dict[str, Any]:
     narrow_dir, narrow_half = axes[0]
     c = box.center
     height = box.top - box.bottom
+    ang = None
     if narrow_half <= 0.037:
         # Fits between the fingers (max opening ~0.08 m): grasp across the narrow side.
         yaw = math.atan2(narrow_dir[1], narrow_dir[0])
@@ -220,21 +301,33 @@ def _grasp_plan(priv: dict[str, Any], obj: str) -> dict[str, Any]:
         xy = c[:2]
     else:
         # Too wide (bowls, plates, mugs): grasp the rim wall, fingers across it radially.
-        radius = narrow_half
+        boxes = _obstacle_boxes(priv, obj)
         base = np.asarray(priv["eef_pos"])[:2]
         best = None
-        for ang in np.linspace(0, 2 * math.pi, 16, endpoint=False):
-            u = np.array([math.cos(ang), math.sin(ang)])
-            p = c[:2] + u * (radius - 0.012)
-            cost = _clearance_cost(priv, obj, p) + 0.3 * np.linalg.norm(p - base)
-            # Prefer keeping the current wrist yaw.
-            cost += 0.05 * abs(_wrap(_closest_yaw(ang, eef_yaw) - eef_yaw))
+        for cand in np.linspace(0, 2 * math.pi, 24, endpoint=False):
+            cand = float(cand)
+            u = np.array([math.cos(cand), math.sin(cand)])
+            rim = _rim_point(priv, obj, cand)
+            p, zc = rim[:2], float(rim[2]) - 0.02
+            cost = (_finger_cost(boxes, p, zc, u, inner=False) + _reach_cost(priv, p)
+                    + 0.3 * np.linalg.norm(p - base)
+                    + 0.05 * abs(_wrap(_closest_yaw(cand, eef_yaw) - eef_yaw)))
+            if banned and any(abs(_wrap(cand - b)) < 0.6 for b in banned):
+                cost += 5.0
             if best is None or cost < best[0]:
-                best = (cost, p, ang)
-        _, xy, yaw = best
-        z = box.top - 0.02
+                best = (cost, p, zc, cand)
+        _, xy, z, ang = best
+        yaw = ang
     yaw = _closest_yaw(yaw, eef_yaw)
-    return {"xy": np.asarray(xy, dtype=np.float64), "z": float(z), "yaw": float(yaw)}
+    return {"xy": np.asarray(xy, dtype=np.float64), "z": float(z), "yaw": float(yaw), "ang": ang}
+
+
+def _grasp_point(priv: dict[str, Any], obj: str, g: dict[str, Any]) -> tuple[np.ndarray, float]:
+    """Current grasp (xy, z): rim grasps follow the object's pose."""
+    if g.get("ang") is None:
+        return g["xy"], g["z"]
+    rim = _rim_point(priv, obj, g["ang"])
+    return rim[:2], float(rim[2]) - 0.02
 
 
 def _clearance_cost(priv: dict[str, Any], obj: str, p: np.ndarray) -> float:
@@ -255,7 +348,14 @@ def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[
     """Where the held object's centre (xy) and bottom (z) should go."""
     if target in priv["bodies"]:
         tb = _box(priv, target)
-        xy = np.asarray(priv["bodies"][target]["pos"])[:2]
+        xy = np.asarray(priv["bodies"][target]["pos"])[:2].copy()
+        # A target at the edge of the workspace (plate far right): place off-centre towards
+        # the robot, still well inside the target's footprint.
+        base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+        r = float(np.linalg.norm(xy - base))
+        shift = min(max(r - (MAX_REACH - 0.03), 0.0), 0.35 * float(min(tb.half[:2])))
+        if shift > 0:
+            xy = xy - shift * (xy - base) / r
         return {"xy": xy, "bottom": tb.top + 0.01, "top": tb.top}
     if target in priv["sites"]:
         s = priv["sites"][target]
@@ -295,14 +395,26 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
     """Approach above, descend, grasp, lift, carry, lower, release, retreat."""
 
     def enter_approach(priv, mem):
-        mem["grasp"] = _grasp_plan(priv, obj)
+        mem["grasp"] = _grasp_plan(priv, obj, mem.get("_banned"))
         mem["obj_z0"] = _box(priv, obj).bottom
+        mem["obj_xy0"] = _box(priv, obj).center[:2].copy()
+
+    def check_descend(priv, mem):
+        # The fingers pushed the object (a bowl sliding off a ramekin): plan again from
+        # where it lies now instead of chasing it.
+        moved = float(np.linalg.norm(_box(priv, obj).center[:2] - mem["obj_xy0"]))
+        if moved > 0.02 and mem.get("_replans", 0) < 3:
+            return "replan"
+        return None
 
     def above(priv, mem):
         g = mem["grasp"]
-        box = _box(priv, obj)
-        z = max(box.top + 0.08, g["z"] + 0.1)
-        return np.array([g["xy"][0], g["xy"][1], z]), g["yaw"]
+        xy, gz = _grasp_point(priv, obj, g)
+        if g.get("ang") is None:
+            z = max(_box(priv, obj).top + 0.08, gz + 0.1)
+        else:  # rim: a short descent keeps high reaches (bowl on a cabinet) on track
+            z = gz + 0.07
+        return np.array([xy[0], xy[1], z]), g["yaw"]
 
     def rise(priv, mem):
         # Lift straight up first when low, so the move does not sweep the scene.
@@ -313,7 +425,8 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
 
     def descend(priv, mem):
         g = mem["grasp"]
-        return np.array([g["xy"][0], g["xy"][1], g["z"]]), g["yaw"]
+        xy, gz = _grasp_point(priv, obj, g)
+        return np.array([xy[0], xy[1], gz]), g["yaw"]
 
     def enter_lift(priv, mem):
         box = _box(priv, obj)
@@ -341,7 +454,10 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
     def _eef_target_for(priv, mem, bottom_z):
         box = _box(priv, obj)
         eef = np.asarray(priv["eef_pos"])
-        off = eef - np.array([box.center[0], box.center[1], box.bottom])
+        # xy of the base centre (body frame), not of the world box: a bowl hanging tilted
+        # from a rim grasp would otherwise land off-centre.
+        base = _base_center(priv, obj)
+        off = eef - np.array([base[0], base[1], box.bottom])
         spec = mem["place"]
         return np.array([spec["xy"][0] + off[0], spec["xy"][1] + off[1], bottom_z + off[2]])
 
@@ -353,6 +469,11 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         spec = mem["place"]
         return _eef_target_for(priv, mem, spec["bottom"]), mem["yaw_hold"]
 
+    def lower_fast(priv, mem):
+        # Full speed down to 5 cm above the drop height, then the slow final lowering.
+        t, _ = lower(priv, mem)
+        return np.array([t[0], t[1], t[2] + 0.05]), mem["yaw_hold"]
+
     def retreat(priv, mem):
         eef = np.asarray(priv["eef_pos"])
         if "retreat" not in mem:
@@ -361,11 +482,12 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
 
     return [
         Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
-        Phase("approach", OPEN, above, tol=0.012, confirm=True),
-        Phase("descend", OPEN, descend, tol=0.006, speed=0.6, confirm=True),
+        Phase("approach", OPEN, above, tol=0.015),
+        Phase("descend", OPEN, descend, tol=0.01, speed=0.6, confirm=True, check=check_descend),
         Phase("grasp", CLOSE, None, steps=14),
         Phase("lift", CLOSE, lift, tol=0.02, on_enter=enter_lift, check=check_lift),
         Phase("carry", CLOSE, carry, tol=0.012, confirm=True),
+        Phase("lower_fast", CLOSE, lower_fast, tol=0.015, confirm=True),
         Phase("lower", CLOSE, lower, tol=0.008, speed=0.5, confirm=True, stall_ok=True),
         Phase("release", OPEN, None, steps=10),
         Phase("retreat", OPEN, retreat, tol=0.02),
@@ -389,6 +511,18 @@ def plan_task(goal: list[list[str]], priv: dict[str, Any]) -> list[tuple[str, li
 
 
 # ----------------------------------------------------------------------------- episode
+
+
+def _restart_mem(mem: dict[str, Any], ban: bool = True) -> None:
+    """Forget a skill's plan but remember the rim side that failed, so the retry picks another."""
+    banned = list(mem.get("_banned", []))
+    g = mem.get("grasp")
+    if ban and g is not None and g.get("ang") is not None:
+        banned.append(float(g["ang"]))
+    keep = {k: v for k, v in mem.items() if k.startswith("_")}
+    mem.clear()
+    mem.update(keep)
+    mem["_banned"] = banned
 
 
 class _Episode:
@@ -428,6 +562,7 @@ class _Episode:
         t.phase += 1
         t.count = 0
         t.entered = False
+        t.integ = np.zeros(3)
         if t.phase >= len(phases):
             t.skill += 1
             t.phase = 0
@@ -451,13 +586,18 @@ class _Episode:
         ph = self._phase(t)
         if ph is not None and ph.check is not None and t.entered:
             verdict = ph.check(priv, self.mem[t.skill])
-            if verdict == "regrasp":
+            if verdict == "replan":
+                n = self.mem[t.skill].get("_replans", 0) + 1
+                t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
+                _restart_mem(self.mem[t.skill], ban=False)
+                self.mem[t.skill]["_replans"] = n
+            elif verdict == "regrasp":
                 self.retries += 1
                 if self.retries > 2:
                     self.status, self.reason = FAILED, "grasp failed three times"
                     return out
-                t.phase, t.count, t.entered = 0, 0, False
-                self.mem[t.skill] = {}
+                t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
+                _restart_mem(self.mem[t.skill])
         self.planned = []
         for h in range(self.horizon):
             out[h] = self._act(t, priv)
@@ -492,17 +632,24 @@ class _Episode:
             goal_pos, goal_yaw = ph.target(view, mem)
             err = goal_pos - t.pos
             rot_err = _rotvec(_down_mat(goal_yaw) @ t.mat.T)
-            reached = (np.linalg.norm(err) < ph.tol and np.linalg.norm(rot_err) < 0.08
+            # Tilt sags by up to ~0.14 rad far out and high up; a few degrees of tilt do not
+            # matter for a grasp from above, the yaw does.
+            reached = (np.linalg.norm(err) < ph.tol and abs(rot_err[2]) < 0.08
+                       and np.linalg.norm(rot_err[:2]) < 0.16
                        and (not ph.confirm or np.linalg.norm(t.vel) < 0.05))
             stalled = (ph.stall_ok and t.measured and t.count > 12
                        and np.linalg.norm(t.vel) < 0.01)
             if (reached and (not ph.confirm or t.measured)) or stalled:
                 self._advance(t)
                 continue
+            if (t.measured and t.count > 8 and np.linalg.norm(t.vel) < 0.03
+                    and np.linalg.norm(err) > 0.5 * ph.tol):
+                # A lowering that stalls on its support keeps its z error: integrate xy only.
+                t.integ = np.clip(t.integ + 0.4 * (err * [1.0, 1.0, 0.0] if ph.stall_ok else err), -0.05, 0.05)
             t.measured = False
             t.count += 1
             # Proportional velocity command: full speed beyond ~4 cm, slowing near the goal.
-            vel = np.clip(err * 20.0, -ph.speed, ph.speed)
+            vel = np.clip((err + t.integ) * 20.0, -ph.speed, ph.speed)
             n = np.linalg.norm(vel)
             if n > ph.speed:
                 vel *= ph.speed / n
@@ -512,8 +659,8 @@ class _Episode:
             t.mat = _expmap(w * ROT_PER_UNIT) @ t.mat
             # A move that runs too long is stuck against something: start the skill over.
             if t.count > 60 and ph.name in ("approach", "descend"):
-                t.phase, t.count, t.entered = 0, 0, False
-                self.mem[t.skill].clear()
+                t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
+                _restart_mem(self.mem[t.skill])
             elif t.count > 200:
                 self._advance(t)
             return a

@@ -48,14 +48,16 @@ def _subtree_bodies(model: Any, root: int) -> list[int]:
     return out
 
 
-def _body_bbox(sim: Any, root: int) -> tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned box of the collision geoms of a body subtree, in the root body frame."""
+def _body_bbox(sim: Any, root: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Axis-aligned box of the collision geoms of a body subtree, in the root body frame,
+    and the world-frame axis-aligned box of each of those geoms as rows (lo xyz, hi xyz)."""
     m, d = sim.model, sim.data
     bodies = set(_subtree_bodies(m, root))
     r_pos = np.asarray(d.body_xpos[root])
     r_mat = np.asarray(d.body_xmat[root]).reshape(3, 3)
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
+    geoms: list[np.ndarray] = []
     aabb = np.asarray(m.geom_aabb) if hasattr(m, "geom_aabb") else None
     for g in range(m.ngeom):
         if int(m.geom_bodyid[g]) not in bodies:
@@ -70,12 +72,13 @@ def _body_bbox(sim: Any, root: int) -> tuple[np.ndarray, np.ndarray]:
             c, h = np.zeros(3), np.full(3, float(m.geom_rbound[g]))
         corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h + c
         world = corners @ g_mat.T + g_pos
+        geoms.append(np.concatenate([world.min(0), world.max(0)]))
         local = (world - r_pos) @ r_mat
         lo = np.minimum(lo, local.min(0))
         hi = np.maximum(hi, local.max(0))
     if not np.all(np.isfinite(lo)):
         lo = hi = np.zeros(3)
-    return lo, hi
+    return lo, hi, np.asarray(geoms, dtype=np.float64).reshape(-1, 6)
 
 
 def _joint_qpos(sim: Any, joints: list[str] | None) -> np.ndarray:
@@ -94,9 +97,9 @@ def extract(env: Any) -> dict[str, Any]:
     Keys: ``eef_pos`` (3,), ``eef_mat`` (3, 3), ``eef_vel`` (3,) (m/s) of the OSC control
     site, ``eef_quat``
     (xyzw), ``gripper_qpos`` (2,), ``bodies`` {name: {pos, quat (wxyz), mat, bbox_lo,
-    bbox_hi (root-body frame), is_fixture, joint_qpos, category}}, ``sites`` {region:
+    bbox_hi (root-body frame), geom_boxes (n, 6) world boxes of its collision geoms, is_fixture, joint_qpos, category}}, ``sites`` {region:
     {pos, mat, size, parent, is_zone}}, ``goal`` (list of [predicate, args...]),
-    ``initial_state``, ``obj_of_interest``, ``language``, ``problem_name``,
+    ``robot_base_pos`` (3,), ``initial_state``, ``obj_of_interest``, ``language``, ``problem_name``,
     ``articulation`` {name: {open_ranges, close_ranges, turnon_ranges, turnoff_ranges}},
     ``success`` (bool).
     """
@@ -121,13 +124,14 @@ def extract(env: Any) -> dict[str, Any]:
                 continue
             bid = e.obj_body_id[name]
             quat = np.array(sim.data.body_xquat[bid], dtype=np.float64)
-            lo, hi = _body_bbox(sim, bid)
+            lo, hi, geom_boxes = _body_bbox(sim, bid)
             bodies[name] = {
                 "pos": np.array(sim.data.body_xpos[bid], dtype=np.float64),
                 "quat": quat,
                 "mat": _quat_wxyz_to_mat(quat),
                 "bbox_lo": lo,
                 "bbox_hi": hi,
+                "geom_boxes": geom_boxes,
                 "is_fixture": bool(is_fixture),
                 "category": str(getattr(obj, "category_name", "")),
                 "joint_qpos": _joint_qpos(sim, list(getattr(obj, "joints", []) or [])),
@@ -158,7 +162,9 @@ def extract(env: Any) -> dict[str, Any]:
         }
 
     pp = e.parsed_problem
+    base = np.array(sim.data.body_xpos[sim.model.body_name2id(robot.robot_model.root_body)], dtype=np.float64)
     return {
+        "robot_base_pos": base,
         "eef_pos": eef_pos,
         "eef_mat": eef_mat,
         "eef_vel": eef_vel,

@@ -19,6 +19,7 @@ from wamcore.export.manifest import (
     dtype_name, file_sha256, read_json, read_safetensors, tensor_sha256,
 )
 from wamcore.policy.config import ConfigError, PolicyConfig
+from wamcore.train.checkpoint import load_into
 
 InferenceBuilder = Callable[[PolicyConfig, list[str]], nn.Module]
 
@@ -86,7 +87,6 @@ def load_export(path: str | Path, device: str | torch.device = "cpu",
         raise ExportError(f"{folder / MODEL_FILE}: SHA-256 differs from {MANIFEST_FILE} (header or metadata changed)")
 
     policy = (build or build_inference_policy)(config, list(manifest.pruned_modules))
-    own = policy.state_dict()
     given = dict(tensors)
     pruned = list(manifest.pruned_modules)
     for k, entry in manifest.removed.items():
@@ -96,23 +96,11 @@ def load_export(path: str | Path, device: str | torch.device = "cpu",
                 raise ExportError(f"{folder / MANIFEST_FILE}: alias {k!r} names twin {entry.twin!r}, "
                                   f"which is not in {MODEL_FILE}")
             given[k] = tensors[entry.twin]
-    missing = sorted(set(own) - set(given))
-    unexpected = sorted(set(given) - set(own))
-    if missing or unexpected:
-        parts = []
-        if missing:
-            parts.append(f"the inference build needs keys {missing[:5]} ({len(missing)}) that the export lacks")
-        if unexpected:
-            parts.append(f"the export has keys {unexpected[:5]} ({len(unexpected)}) this architecture does not")
-        raise ExportError(f"{folder / MODEL_FILE}: export from another architecture: {'; '.join(parts)}")
-    for k, t in own.items():
-        if tuple(given[k].shape) != tuple(t.shape) or given[k].dtype != t.dtype:
-            raise ExportError(f"{folder / MODEL_FILE}: key {k!r} is {given[k].dtype} {tuple(given[k].shape)}, "
-                              f"the inference build expects {t.dtype} {tuple(t.shape)}")
-    if architecture_sha256(own) != manifest.architecture_sha256:
+    load_into(policy, given, folder / MODEL_FILE, error=ExportError, mismatch="export from another architecture")
+    # the hash covers keys, shapes and dtypes only, so loading first does not change it
+    if architecture_sha256(policy.state_dict()) != manifest.architecture_sha256:
         raise ExportError(f"{folder / MANIFEST_FILE}: field 'architecture_sha256' does not match the inference build "
                           f"of {folder / CONFIG_FILE}")
-    policy.load_state_dict(given, strict=True)
     policy.normalizer = normalizer
     return policy.to(device).eval(), normalizer
 

@@ -137,8 +137,10 @@ def open_checkpoint(folder: str | Path, kind: str | None = None) -> Checkpoint:
     return Checkpoint(folder, meta)
 
 
-def load_into(module: nn.Module, tensors: dict[str, torch.Tensor], source: str | Path, prefix: str = "") -> None:
-    """Strictly copy ``tensors`` (keys under ``prefix``) into ``module``; every mismatch names the key."""
+def load_into(module: nn.Module, tensors: dict[str, torch.Tensor], source: str | Path, prefix: str = "", *,
+              error: type[Exception] = CheckpointError, mismatch: str = "does not fit this architecture") -> None:
+    """Strictly copy ``tensors`` (keys under ``prefix``) into ``module``; every mismatch is an
+    ``error`` naming ``source`` and the key (``mismatch`` says what a different key set means)."""
     own = module.state_dict()
     given = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
     missing = sorted(set(own) - set(given))
@@ -149,13 +151,13 @@ def load_into(module: nn.Module, tensors: dict[str, torch.Tensor], source: str |
             parts.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''} ({len(missing)})")
         if unexpected:
             parts.append(f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''} ({len(unexpected)})")
-        raise CheckpointError(f"{source}: does not fit this architecture: {'; '.join(parts)}")
+        raise error(f"{source}: {mismatch}: {'; '.join(parts)}")
     for k, t in own.items():
         if tuple(given[k].shape) != tuple(t.shape):
-            raise CheckpointError(f"{source}: key {prefix + k!r} has shape {tuple(given[k].shape)}, "
-                                  f"the model expects {tuple(t.shape)}")
+            raise error(f"{source}: key {prefix + k!r} has shape {tuple(given[k].shape)}, "
+                        f"the model expects {tuple(t.shape)}")
         if given[k].dtype != t.dtype:
-            raise CheckpointError(f"{source}: key {prefix + k!r} has dtype {given[k].dtype}, the model expects {t.dtype}")
+            raise error(f"{source}: key {prefix + k!r} has dtype {given[k].dtype}, the model expects {t.dtype}")
     module.load_state_dict(given, strict=True)
 
 

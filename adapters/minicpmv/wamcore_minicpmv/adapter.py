@@ -45,44 +45,34 @@ _MARKUP_DEFAULTS = {
 
 
 class PlaceholderEmbedding(nn.Module):
-    """Token embedding = the checkpoint's rows (a frozen buffer, bitwise unchanged) plus
-    ``placeholder_weight``, the rows appended for tokens the checkpoint did not have.
+    """The token embedding after placeholder registration: one frozen buffer holding the
+    checkpoint's rows, bitwise unchanged, then zero rows for the appended placeholder tokens.
 
-    The buffer keeps the native state-dict key (``...embed_tokens.weight``).
+    MiniCPM-V's vocabulary has no unused rows, so the table must grow. A buffer (under the
+    native state-dict key ``...embed_tokens.weight``) keeps the original rows out of every
+    optimiser, weight decay included; the appended rows need no training because the base
+    adapter overwrites placeholder positions with the learned queries.
     """
 
     def __init__(self, original: nn.Embedding, num_new: int):
         super().__init__()
         weight = original.weight.detach()
-        self.register_buffer("weight", weight, persistent=True)
+        extra = torch.zeros(num_new, weight.shape[1], dtype=weight.dtype, device=weight.device)
+        self.register_buffer("weight", torch.cat([weight, extra], dim=0), persistent=True)
         self.num_original = int(weight.shape[0])
         self.embedding_dim = int(weight.shape[1])
         self.padding_idx = original.padding_idx
-        # these rows never reach the model (the base replaces placeholder positions with
-        # the learned queries), so zeros are a deterministic, harmless start
-        self.placeholder_weight = nn.Parameter(
-            torch.zeros(num_new, self.embedding_dim, dtype=weight.dtype, device=weight.device)
-        )
 
     @property
     def num_embeddings(self) -> int:
-        return self.num_original + int(self.placeholder_weight.shape[0])
-
-    def full_weight(self) -> torch.Tensor:
-        """All rows, checkpoint rows first (for inspection and export)."""
-        return torch.cat([self.weight, self.placeholder_weight], dim=0)
+        return int(self.weight.shape[0])
 
     def forward(self, input_ids: torch.Tensor) -> torch.Tensor:
-        v = self.num_original
-        base = F.embedding(input_ids.clamp(max=v - 1), self.weight)
-        n_new = self.placeholder_weight.shape[0]
-        if n_new == 0:
-            return base
-        new = F.embedding((input_ids - v).clamp(min=0, max=n_new - 1), self.placeholder_weight)
-        return torch.where((input_ids >= v).unsqueeze(-1), new, base)
+        return F.embedding(input_ids, self.weight)
 
     def extra_repr(self) -> str:
-        return f"{self.num_original} frozen + {self.placeholder_weight.shape[0]} new rows, dim {self.embedding_dim}"
+        return f"{self.num_original} checkpoint + {self.num_embeddings - self.num_original} placeholder rows (frozen), " \
+               f"dim {self.embedding_dim}"
 
 
 class MiniCPMVAdapter(BackboneAdapter):
@@ -108,6 +98,8 @@ class MiniCPMVAdapter(BackboneAdapter):
             self.image_processor = tiny_image_processor(spec.image_size)
         elif spec.preset is not None:
             raise SpecError(f"backbone.preset={spec.preset!r}: the minicpmv adapter knows only 'tiny'")
+        elif spec.weights == "random":
+            model = self._build_random(spec, dtype)
         else:
             common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
             # a ForConditionalGeneration checkpoint loads into the base class (the
@@ -123,6 +115,47 @@ class MiniCPMVAdapter(BackboneAdapter):
         if lm.config is not model.config.text_config:
             raise RuntimeError("minicpmv: language model config is not the text_config object (truncation would desync)")
         self._markup = self._resolve_markup(model)
+        return model
+
+    def _build_random(self, spec: BackboneSpec, dtype: torch.dtype) -> nn.Module:
+        """``model``'s architecture from its config alone, random weights seeded by
+        ``spec.seed`` (benchmarks, parameter accounting; works under ``torch.device("meta")``).
+
+        No hub vocabulary is reachable, so the prompt comes from the tiny byte-level
+        tokenizer. The embedding keeps the config's full ``vocab_size`` (real parameter count
+        and compute); the config's image/video token ids are pointed at the tokenizer's ids,
+        because the model scatters image features at those ids.
+        """
+        from pathlib import Path
+
+        from transformers import AutoConfig, AutoImageProcessor, MiniCPMV4_6Model
+
+        from wamcore_minicpmv.tiny import tiny_tokenizer
+
+        common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
+        config = AutoConfig.from_pretrained(spec.model, **common)
+        if config.model_type != "minicpmv4_6":
+            raise SpecError(f"backbone.model={spec.model!r} is a {config.model_type!r} model; the minicpmv adapter "
+                            f"expects model_type 'minicpmv4_6'")
+        self.tokenizer = tiny_tokenizer()
+        if len(self.tokenizer) > config.text_config.vocab_size:
+            raise SpecError(f"{spec.model}: vocab_size {config.text_config.vocab_size} is smaller than the "
+                            f"byte-level tokenizer ({len(self.tokenizer)} tokens)")
+        config.image_token_id = int(self.tokenizer.convert_tokens_to_ids(self.tokenizer.image_token))
+        config.video_token_id = int(self.tokenizer.convert_tokens_to_ids(self.tokenizer.video_token))
+        config.text_config.pad_token_id = self.tokenizer.pad_token_id
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(spec.seed)
+            model = MiniCPMV4_6Model._from_config(config, dtype=dtype, attn_implementation=spec.attn_implementation)
+        if (Path(spec.model) / "preprocessor_config.json").is_file():
+            self.image_processor = AutoImageProcessor.from_pretrained(spec.model, backend="pil", **common)
+        else:
+            from transformers.models.minicpmv4_6 import MiniCPMV4_6ImageProcessorPil
+
+            self.image_processor = MiniCPMV4_6ImageProcessorPil(
+                patch_size=config.vision_config.patch_size, scale_resolution=spec.image_size, slice_mode=False,
+                use_image_id=True,
+            )
         return model
 
     def _resolve_markup(self, model: nn.Module) -> dict[str, int]:
@@ -267,8 +300,7 @@ class MiniCPMVAdapter(BackboneAdapter):
             "vision_tower": ["backbone.vision_tower.*"],
             "vision_merger": ["backbone.merger.*"],
             "language_model": [f"backbone.language_model.{c}.*" for c in lm_children],
-            # only the appended placeholder rows are parameters; the checkpoint rows are a buffer
-            "token_embeddings": ["backbone.language_model.embed_tokens.*"],
+            # no "token_embeddings" group: the grown table is a frozen buffer (PlaceholderEmbedding)
         }
 
     def language_layers(self) -> nn.ModuleList:

@@ -1,0 +1,100 @@
+"""The benchmark's fast and naive paths agree through the whole policy; the CLI writes
+complete results. No timing is asserted."""
+
+import json
+
+import pytest
+import torch
+
+from wamcore.bench.latency import STAGES, STAGE_TITLES, LatencyBenchSpec, build_policy, make_inputs, timed_chunk
+from wamcore.bench.roofline import count_flops, matmul_peak
+from wamcore.cli.main import main
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    spec = LatencyBenchSpec(config="tiny", backbone="qwen35", batch_size=2)
+    policy, cfg, _ = build_policy(spec)
+    return spec, policy, cfg
+
+
+def test_fast_and_naive_actions_agree_end_to_end(tiny):
+    spec, policy, _ = tiny
+    obs, state, noise = make_inputs(policy, 2, 0, "pick up the bowl", torch.device("cpu"))
+    fast = policy.predict(obs, state, noise=noise, fast=True)
+    naive = policy.predict(obs, state, noise=noise, fast=False)
+    assert fast.shape == (2, policy.config.expert.horizon, policy.config.expert.action_dim)
+    torch.testing.assert_close(fast, naive, atol=1e-5, rtol=1e-5)
+    assert (fast - noise).abs().max() > 1e-3  # the perturbed expert moved the noise
+    # the staged chunk the benchmark times computes the same actions as predict()
+    _, acts = timed_chunk(policy, obs, state, noise, torch.device("cpu"))
+    torch.testing.assert_close(acts["flow_fast"], fast, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(acts["flow_naive"], naive, atol=1e-6, rtol=1e-6)
+    # and the actions depend on the noise
+    other = policy.predict(obs, state, noise=noise + 1.0, fast=True)
+    assert (other - fast).abs().max() > 1e-3
+
+
+def test_counted_flops_match_the_analytic_counts(tiny):
+    """The op counter (used for backbone and DINOv3) agrees with wamcore.action.flops on the
+    expert, decoder and mapper, fast and naive."""
+    from wamcore.action.flops import decoder_flops, expert_chunk_flops, mapper_flops
+
+    spec, policy, cfg = tiny
+    obs, state, noise = make_inputs(policy, 2, 0, "pick up the bowl", torch.device("cpu"))
+    counted = {}
+
+    def counter(stage):
+        class C:
+            def __enter__(self):
+                self.cm = count_flops()
+                self.r = self.cm.__enter__()
+
+            def __exit__(self, *exc):
+                self.cm.__exit__(*exc)
+                counted[stage] = counted.get(stage, 0) + self.r.total
+
+        return C()
+
+    timed_chunk(policy, obs, state, noise, torch.device("cpu"), counter=counter)
+    n = cfg.layout.num_flow
+    assert counted["flow_fast"] == expert_chunk_flops(cfg.expert, 2, n, fast=True)["total"]
+    assert counted["flow_naive"] == expert_chunk_flops(cfg.expert, 2, n, fast=False)["total"]
+    assert counted["mapper_decoder"] == decoder_flops(cfg.world, 2) + mapper_flops(cfg.mapper, 2, cfg.layout.num_latent_action)
+    assert counted["backbone"] > 0 and counted["dinov3"] > 0
+
+
+def test_matmul_peak_reports_each_size():
+    r = matmul_peak(torch.device("cpu"), torch.float32, sizes=(64, 128), seconds=0.01)
+    assert set(r["gflops_by_size"]) == {"64", "128"} and r["peak_gflops"] == max(r["gflops_by_size"].values()) > 0
+
+
+def test_cli_bench_tiny_writes_json_and_markdown(tmp_path):
+    out = tmp_path / "bench"
+    rc = main(["bench", "--config", "tiny", "--runs", "2", "--warmup", "1", "--out", str(out), "--quiet",
+               "--matmul-sizes", "64,128"])
+    assert rc == 0
+    js = json.loads((out / "latency-tiny-qwen35-b1.json").read_text())
+    md = (out / "latency-tiny-qwen35-b1.md").read_text()
+    (v,) = js["variants"]
+    assert v["name"] == "fp32" and set(v["stages"]) == set(STAGES)
+    for s in STAGES:
+        st = v["stages"][s]
+        assert len(st["times_s"]) == 2 and st["p10_s"] <= st["median_s"] <= st["p90_s"]
+        assert f"| fp32 | {STAGE_TITLES[s]} |" in md
+    # end to end is the shared stages plus that path's flow, run by run
+    for i in range(2):
+        shared = sum(v["stages"][s]["times_s"][i] for s in ("backbone", "mapper_decoder", "dinov3"))
+        assert v["stages"]["e2e_fast"]["times_s"][i] == pytest.approx(shared + v["stages"]["flow_fast"]["times_s"][i])
+    assert v["max_abs_diff_fast_naive"] < 1e-5
+    assert v["memory"]["peak_rss_gib"] > 0
+    assert js["flops"]["counted"]["flow_naive"] > js["flops"]["counted"]["flow_fast"] > 0
+    assert js["machine"]["torch_threads"] >= 1 and "cpu_model" in js["machine"]
+    assert js["versions"]["torch"] == torch.__version__.split("+")[0] or js["versions"]["torch"].startswith(torch.__version__.split("+")[0])
+    assert js["bench"]["config"] == "tiny" and js["policy_config"]["backbone"]["adapter"] == "qwen35"
+
+
+def test_paper_config_names_a_missing_config_folder(tmp_path):
+    rc = main(["bench", "--config", "paper", "--backbone", "qwen35", "--model", str(tmp_path / "nope"),
+               "--out", str(tmp_path / "o"), "--quiet"])
+    assert rc == 2

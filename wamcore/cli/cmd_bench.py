@@ -1,0 +1,63 @@
+"""``wamcore bench``: latency per stage, peak memory and roofline of one action chunk."""
+
+from __future__ import annotations
+
+import sys
+
+DEFAULT_CONFIGS_DIR = "/work/shared/configs"
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="latency and peak memory of one action chunk (fast beside naive path)")
+    p.add_argument("--config", choices=("tiny", "paper"), default="tiny",
+                   help="tiny: test sizes; paper: appendix-A sizes, real backbone architecture, random weights")
+    p.add_argument("--backbone", default="qwen35", help="adapter name (qwen35, qwen3vl, minicpmv, ...)")
+    p.add_argument("--model", help="paper: folder with the backbone's config.json "
+                                   "(default: <configs-dir>/<the backbone's folder>)")
+    p.add_argument("--vision-model", help="paper: folder with DINOv3's config.json")
+    p.add_argument("--configs-dir", default=DEFAULT_CONFIGS_DIR, help="where the real config folders are")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--runs", type=int, default=5, help="timed chunks per variant")
+    p.add_argument("--warmup", type=int, default=1, help="untimed chunks per variant first")
+    p.add_argument("--bf16", action="store_true", help="also measure bf16 (weights cast, autocast) after fp32")
+    p.add_argument("--bf16-only", action="store_true", help="measure bf16 only")
+    p.add_argument("--compile", action="store_true", help="also measure with torch.compile (expert, decoder)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--matmul-sizes", default="512,1024,2048", help="square matmul sizes for the peak (comma list)")
+    p.add_argument("--out", required=True, help="folder for latency-*.json and latency-*.md")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pydantic import ValidationError
+
+    from wamcore.bench.latency import LatencyBenchSpec, render_markdown, run_latency, write_result
+
+    try:
+        sizes = tuple(int(x) for x in args.matmul_sizes.split(","))
+    except ValueError:
+        print(f"error: --matmul-sizes must be a comma list of integers, got {args.matmul_sizes!r}", file=sys.stderr)
+        return 2
+    precisions = ("bf16",) if args.bf16_only else (("fp32", "bf16") if args.bf16 else ("fp32",))
+    try:
+        spec = LatencyBenchSpec(
+            config=args.config, backbone=args.backbone, model=args.model, vision_model=args.vision_model,
+            batch_size=args.batch_size, runs=args.runs, warmup=args.warmup, precisions=precisions,
+            compile=args.compile, device=args.device, threads=args.threads, seed=args.seed,
+            matmul_sizes=sizes,
+        )
+    except ValidationError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        result = run_latency(spec, configs_dir=args.configs_dir, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    js, md = write_result(result, args.out)
+    print(render_markdown(result))
+    print(f"wrote {js} and {md}")
+    return 0

@@ -1,0 +1,20 @@
+"""``wamcore demo``: record, train, export, verify, evaluate and report, on a CPU machine."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="the main job: from nothing to an evaluated, exported policy (~10 min on CPU)")
+    p.add_argument("--backbone", default="qwen35", help="adapter name (default qwen35); the only thing that changes")
+    p.add_argument("--out", default="runs/demo", help="output folder (rerun to resume)")
+    p.add_argument("--size", choices=["default", "ci"], default="default",
+                   help="'ci' runs every stage at the smallest size (CI uses it)")
+    p.add_argument("--workers", type=int, default=None, help="simulator worker processes")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from wamcore.demo.run import run_demo
+
+    run_demo(backbone=args.backbone, out=args.out, size=args.size, workers=args.workers)
+    return 0

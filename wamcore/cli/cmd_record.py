@@ -1,0 +1,99 @@
+"""``wamcore record``: run a policy (the scripted expert) in LIBERO and write a LeRobot v3 dataset."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("record", help="record policy rollouts in the LIBERO simulator as a LeRobot v3 dataset",
+                       description="Rerunning into the same --out resumes without duplicating episodes.")
+    p.add_argument("--policy", required=True, help="expert | zero | module:factory | checkpoint/export folder")
+    p.add_argument("--preset", required=True, help="eval spec: paper | smoke | a JSON/YAML spec file")
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--workers", type=int, default=1, help="parallel simulator processes")
+    p.add_argument("--image-size", type=int, help="camera frames stored at SxS (the spec's policy_image_size)")
+    p.add_argument("--render-size", type=int, help="simulator render size (default: the spec's, at least --image-size)")
+    p.add_argument("--suites", nargs="+", help="suites to record (default: the spec's)")
+    p.add_argument("--tasks", nargs="+", help="task indices or names, for every suite (default: the spec's)")
+    p.add_argument("--trials", type=int, help="trials per task (init states 0..N-1)")
+    p.add_argument("--max-steps", type=int, help="policy steps per episode before a failure is declared")
+    p.add_argument("--after-success-steps", type=int, default=None,
+                   help="most steps run after the first success (release and retreat; default 60)")
+    p.add_argument("--no-stop-on-done", action="store_true",
+                   help="always run the full --after-success-steps, even when the policy reports it is done")
+    p.add_argument("--keep-failures", action="store_true", help="keep failed episodes too, with success=false")
+    p.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"], help="offscreen rendering backend")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _task_ref(text: str):
+    return int(text) if text.lstrip("-").isdigit() else text
+
+
+def build_spec(args):
+    """The preset (or spec file) with the command-line overrides applied."""
+    from pathlib import Path
+
+    from wamcore.eval.spec import PRESETS, UPSTREAM_MAX_STEPS, SuiteSpec, get_preset, load_spec
+
+    if args.preset in PRESETS:
+        spec = get_preset(args.preset)
+    elif Path(args.preset).is_file():
+        spec = load_spec(args.preset)
+    else:
+        raise ValueError(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)} or an existing spec file")
+    data = spec.model_dump(mode="python")
+    by_name = {s["name"]: s for s in data["suites"]}
+    names = args.suites or list(by_name)
+    suites = []
+    for name in names:
+        base = by_name.get(name, {})
+        # a suite not in the spec: its upstream step budget (LIBERO-PRO variants: of the suite they vary)
+        default_steps = base.get("max_steps") or next(
+            (v for k, v in sorted(UPSTREAM_MAX_STEPS.items(), key=lambda kv: -len(kv[0])) if name.startswith(k)),
+            max(UPSTREAM_MAX_STEPS.values()))
+        tasks = tuple(_task_ref(t) for t in args.tasks) if args.tasks else base.get("tasks", "all")
+        suites.append(SuiteSpec(name=name, tasks=tasks, max_steps=args.max_steps or default_steps))
+    data["suites"] = tuple(suites)
+    if args.trials is not None:
+        data["trials_per_task"] = args.trials
+    if args.image_size is not None:
+        data["policy_image_size"] = args.image_size
+        data["render_size"] = max(data["render_size"], args.image_size)
+    if args.render_size is not None:
+        data["render_size"] = args.render_size
+    return type(spec).model_validate(data)
+
+
+def run(args) -> int:
+    from pydantic import ValidationError
+
+    from wamcore.data.lerobot import DatasetError
+    from wamcore.eval.policies import resolve_policy
+    from wamcore.eval.record import RecordOptions, record_dataset
+    from wamcore.eval.results import ResultsError
+
+    try:
+        if args.workers < 1:
+            raise ValueError(f"--workers: expected >= 1, got {args.workers}")
+        spec = build_spec(args)
+        opts = {"keep_failures": args.keep_failures, "stop_on_policy_done": not args.no_stop_on_done}
+        if args.after_success_steps is not None:
+            opts["after_success_steps"] = args.after_success_steps
+        options = RecordOptions(**opts)
+        policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk)
+        info = {"policy": args.policy, "name": policy.metadata().get("name")}
+        result = record_dataset(policy, spec, args.out, options=options, workers=args.workers, policy_info=info,
+                                progress=not args.no_progress, mujoco_gl=args.mujoco_gl)
+    except (ValueError, ValidationError, OSError, TypeError, DatasetError, ResultsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    pooled = result["eval"]["pooled"]
+    print(json.dumps({"dataset": str(args.out), "recorded_now": result["recorded"],
+                      "dropped_failures_now": result["dropped_failures"], "episodes": result["episodes"],
+                      "frames": result["frames"], "wall_s": result["wall_s"],
+                      "success_rate": pooled["success_rate"], "attempted": pooled["episodes"]}, indent=2))
+    return 0

@@ -1,0 +1,240 @@
+"""``wamcore demo``: from nothing to an evaluated, exported policy on one CPU machine.
+
+1. record a small LeRobot v3 dataset in the LIBERO simulator with the scripted expert;
+2. train Stage 1 (latent world model) and Stage 2 (policy) briefly with the tiny preset of
+   the chosen backbone;
+3. export the deploy checkpoint and verify it;
+4. evaluate the exported policy closed loop;
+5. write a report folder: configs, metrics, loss plot, eval table, a rollout video, and a
+   PCA picture of h_t, h_{t+Delta} and the predicted subgoal.
+
+Every stage resumes: rerunning with the same ``--out`` continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import PositiveInt
+
+from wamcore.io import atomic_write_json, atomic_write_text, library_versions
+from wamcore.specs import StrictModel
+
+
+class DemoSize(StrictModel):
+    """How much the demo records, trains and evaluates."""
+
+    record_tasks: tuple[int, ...]
+    record_trials: PositiveInt
+    image_size: PositiveInt = 64
+    stage1_steps: PositiveInt
+    stage1_batch: PositiveInt = 16
+    stage2_steps: PositiveInt
+    stage2_batch: PositiveInt = 8
+    delta: PositiveInt = 8
+    val_episodes: int = 1
+    eval_tasks: tuple[int, ...] = (0,)
+    eval_trials: PositiveInt = 1
+    eval_max_steps: PositiveInt = 120
+    workers: PositiveInt = 2
+
+
+SIZES: dict[str, DemoSize] = {
+    # about ten minutes on a 2-core CPU
+    "default": DemoSize(record_tasks=(0, 1, 2), record_trials=3, stage1_steps=400, stage2_steps=200,
+                        val_episodes=2, eval_tasks=(0, 1), eval_max_steps=120),
+    # the same path at the smallest size that still exercises every stage (CI)
+    "ci": DemoSize(record_tasks=(0,), record_trials=2, stage1_steps=30, stage1_batch=8, stage2_steps=8,
+                   stage2_batch=4, val_episodes=1, eval_tasks=(0,), eval_max_steps=16, workers=1),
+}
+SUITE = "libero_object"
+
+
+def _say(step: int, total: int, text: str) -> None:
+    print(f"[{step}/{total}] {text}", flush=True)
+
+
+def _record_spec(size: DemoSize):
+    from wamcore.eval.spec import EvalSpec, SuiteSpec, UPSTREAM_MAX_STEPS
+
+    return EvalSpec(suites=(SuiteSpec(name=SUITE, tasks=size.record_tasks, max_steps=UPSTREAM_MAX_STEPS[SUITE]),),
+                    trials_per_task=size.record_trials, render_size=size.image_size * 2,
+                    policy_image_size=size.image_size, hard_reset=False)
+
+
+def _eval_spec(size: DemoSize):
+    from wamcore.eval.spec import EvalSpec, SuiteSpec
+
+    return EvalSpec(suites=(SuiteSpec(name=SUITE, tasks=size.eval_tasks, max_steps=size.eval_max_steps),),
+                    trials_per_task=size.eval_trials, render_size=size.image_size * 2,
+                    policy_image_size=size.image_size, hard_reset=False)
+
+
+def run_config(backbone: str, dataset: Path, out: Path, size: DemoSize):
+    from wamcore.policy.presets import tiny_policy_config
+    from wamcore.train.config import RunConfig
+
+    policy = tiny_policy_config(backbone, name=f"demo-{backbone}")
+    return RunConfig.model_validate({
+        "policy": policy.model_dump(mode="json"),
+        "data": {"dataset": str(dataset), "delta": size.delta, "val_episodes": size.val_episodes},
+        "stage1": {"steps": size.stage1_steps, "batch_size": size.stage1_batch, "output_dir": str(out / "stage1"),
+                   "log_every": 5, "checkpoint_every": max(size.stage1_steps // 2, 1), "optim": {"lr_world": 1e-3},
+                   "device": "auto"},
+        "stage2": {"steps": size.stage2_steps, "batch_size": size.stage2_batch, "output_dir": str(out / "stage2"),
+                   "log_every": 5, "checkpoint_every": max(size.stage2_steps // 2, 1),
+                   "optim": {"lr_backbone": 3e-4, "lr_expert": 3e-4, "lr_world": 3e-4, "lr_mapper": 3e-4},
+                   "init_from": str(out / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}"),
+                   "device": "auto"},
+    })
+
+
+def feature_picture(policy, dataset: Path, delta: int, out: Path) -> dict:
+    """PCA colouring of h_t, the true h_{t+Delta} and the policy's subgoal on a recorded frame."""
+    from wamcore.adapter import CanonicalBatch
+    from wamcore.data.lerobot import LIBERO_MAIN, LIBERO_WRIST, LeRobotDataset
+    from wamcore.demo.report import plot_feature_pca
+
+    ds = LeRobotDataset(dataset)
+    ep = ds.num_episodes - 1  # a held-out episode
+    n = ds.episode_length(ep)
+    t = min(n // 3, n - 1 - delta)
+    frames = ds.video_frames(LIBERO_MAIN, ep, [t, t + delta])
+    wrist = ds.video_frames(LIBERO_WRIST, ep, [t])
+    lo, _ = ds.episode_range(ep)
+    state = ds.column("observation.state")[lo + t][None].astype(np.float32)
+    obs = CanonicalBatch([ds.episode_task(ep)], {"main": torch.from_numpy(frames[:1].copy()),
+                                                 "wrist": torch.from_numpy(wrist.copy())})
+    norm_state = torch.from_numpy(np.asarray(policy.normalizer.normalize("observation.state", state), np.float32))
+    tr = policy.trace(obs, norm_state, noise=torch.zeros(1, policy.config.action.horizon, policy.config.action.action_dim))
+    with torch.no_grad():
+        h_future = policy.encoder(torch.from_numpy(frames[1:].copy()))
+    h_t, h_hat = tr.h_t[0].numpy(), tr.h_hat[0].numpy()
+    plot_feature_pca(frames[0], frames[1], h_t, h_future[0].numpy(), h_hat, out,
+                     title=f"episode {ep}, t={t}, Δ={delta} frames: {ds.episode_task(ep)}")
+    return {"episode": ep, "t": t, "mse_subgoal": float(np.mean((h_hat - h_future[0].numpy()) ** 2)),
+            "mse_copy_current": float(np.mean((h_t - h_future[0].numpy()) ** 2))}
+
+
+def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
+             size: Literal["default", "ci"] = "default", workers: int | None = None) -> dict[str, Path]:
+    from wamcore.data.lerobot import LeRobotDataset
+    from wamcore.demo.report import plot_losses
+    from wamcore.eval.record import record_dataset
+    from wamcore.eval.runner import run_eval
+    from wamcore.experts import make_expert_policy
+    from wamcore.export.export import export_checkpoint
+    from wamcore.export.verify import verify_export
+    from wamcore.plugins import get_adapter_class
+    from wamcore.policy.runtime import load_policy
+    from wamcore.train.loop import train
+    from wamcore.train.probe import stage1_heldout_report
+    from wamcore.train.stages import Stage1Runner, Stage2Runner
+
+    get_adapter_class(backbone)  # an unknown backbone fails before any work
+    cfg = SIZES[size]
+    if workers is not None:
+        cfg = cfg.model_copy(update={"workers": workers})
+    out = Path(out)
+    report = out / "report"
+    (out / "config").mkdir(parents=True, exist_ok=True)
+    report.mkdir(parents=True, exist_ok=True)
+    total = 6
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(name: str, since: float) -> float:
+        timings[name] = round(time.perf_counter() - since, 1)
+        return time.perf_counter()
+
+    # 1. demonstrations
+    t = time.perf_counter()
+    dataset = out / "dataset"
+    rec_spec = _record_spec(cfg)
+    _say(1, total, f"recording expert demonstrations in the LIBERO simulator -> {dataset}")
+    record_dataset(make_expert_policy(), rec_spec, dataset, workers=cfg.workers, image_size=cfg.image_size)
+    ds = LeRobotDataset(dataset)
+    if ds.num_episodes <= cfg.val_episodes:
+        raise RuntimeError(f"{dataset}: only {ds.num_episodes} successful episodes were recorded; the demo needs more "
+                           f"than data.val_episodes={cfg.val_episodes}")
+    t = lap("record", t)
+
+    # 2. stage 1
+    run = run_config(backbone, dataset, out, cfg)
+    atomic_write_text(out / "config" / "run.json", json.dumps(run.model_dump(mode="json"), indent=2))
+    atomic_write_json(out / "config" / "record_spec.json", rec_spec.model_dump(mode="json"))
+    atomic_write_json(out / "config" / "eval_spec.json", _eval_spec(cfg).model_dump(mode="json"))
+    atomic_write_json(out / "config" / "demo_size.json", {"size": size, **cfg.model_dump(mode="json")})
+    _say(2, total, f"training stage 1 (latent world model) for {cfg.stage1_steps} steps -> {out / 'stage1'}")
+    runner1 = Stage1Runner()
+    s1 = train(run, runner1, progress=True)
+    train_pairs, val_pairs = runner1.datasets(run)
+    heldout = stage1_heldout_report(s1.model, train_pairs, val_pairs) if val_pairs is not None else {}
+    atomic_write_json(report / "stage1_heldout.json", heldout)
+    t = lap("stage1", t)
+
+    # 3. stage 2
+    _say(3, total, f"training stage 2 (policy, backbone {backbone}) for {cfg.stage2_steps} steps -> {out / 'stage2'}")
+    s2 = train(run, Stage2Runner(), progress=True)
+    t = lap("stage2", t)
+
+    # 4. export and verify
+    deploy = out / "export"
+    _say(4, total, f"exporting the deploy checkpoint -> {deploy}")
+    export_checkpoint(s2.final_checkpoint, deploy, overwrite=True)
+    verdict = verify_export(s2.final_checkpoint, deploy)
+    atomic_write_text(report / "verify.txt", verdict.text() + "\n")
+    atomic_write_json(report / "verify.json", verdict.to_json())
+    if not verdict.ok:
+        raise RuntimeError(f"verify failed:\n{verdict.text()}")
+    t = lap("export_verify", t)
+
+    # 5. closed-loop evaluation of the export
+    results = out / "eval"
+    _say(5, total, f"evaluating the exported policy closed loop in LIBERO -> {results}")
+    policy = load_policy(deploy)
+    summary = run_eval(policy, _eval_spec(cfg), results, workers=min(cfg.workers, len(cfg.eval_tasks)), video=True,
+                       policy_info={"name": f"demo-{backbone}", "export": str(deploy)})
+    t = lap("eval", t)
+
+    # 6. report
+    _say(6, total, f"writing the report -> {report}")
+    losses = plot_losses({"stage 1": out / "stage1" / "metrics.jsonl", "stage 2": out / "stage2" / "metrics.jsonl"},
+                         report / "losses.png")
+    pca = feature_picture(policy.policy, dataset, cfg.delta, report / "features_pca.png")
+    videos = sorted((results / "videos").glob("*.mp4"))
+    video = report / "rollout.mp4"
+    if videos:
+        shutil.copyfile(videos[0], video)
+    shutil.copyfile(results / "summary.md", report / "eval_summary.md")
+    for stage in ("stage1", "stage2"):
+        shutil.copyfile(out / stage / "metrics.jsonl", report / f"{stage}_metrics.jsonl")
+    shutil.copyfile(out / "config" / "run.json", report / "config.json")
+    timings["total"] = round(time.perf_counter() - t_start, 1)
+    facts = {"backbone": backbone, "size": size, "episodes_recorded": ds.num_episodes, "timings_s": timings,
+             "stage1_final": s1.last_metrics, "stage2_final": s2.last_metrics, "stage1_heldout": heldout,
+             "subgoal_picture": pca, "eval": summary.get("pooled", summary), "verify_ok": verdict.ok,
+             "versions": library_versions()}
+    atomic_write_json(report / "demo.json", facts)
+    artefacts = {
+        "config": report / "config.json",
+        "metrics": report / "stage2_metrics.jsonl",
+        "loss plot": losses,
+        "eval summary": report / "eval_summary.md",
+        "rollout video": video,
+        "feature picture": report / "features_pca.png",
+        "verify": report / "verify.txt",
+        "deploy export": deploy,
+        "dataset": dataset,
+        "facts": report / "demo.json",
+    }
+    print(f"\ndemo finished in {timings['total']:.0f} s (backbone {backbone}, size {size})")
+    for name, path in artefacts.items():
+        print(f"  {name:16s} {path}")
+    return artefacts
