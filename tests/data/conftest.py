@@ -9,9 +9,7 @@ import pytest
 from wamcore.data.lerobot import LeRobotDataset
 from wamcore.data.synthetic import build_synthetic_dataset
 
-LENGTHS = (24, 32, 40)
-IMAGE_SIZE = 64
-FPS = 10
+from data_constants import FPS, IMAGE_SIZE, LENGTHS
 
 
 @pytest.fixture(scope="session")

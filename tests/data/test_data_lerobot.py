@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import FPS, IMAGE_SIZE, LENGTHS
+from data_constants import FPS, IMAGE_SIZE, LENGTHS
 
 from wamcore.data.lerobot import (
     LIBERO_MAIN,

@@ -6,7 +6,7 @@ import numpy as np
 import pydantic
 import pytest
 import torch
-from conftest import LENGTHS
+from data_constants import LENGTHS
 
 from wamcore.data.lerobot import LIBERO_MAIN, LIBERO_WRIST
 from wamcore.data.normalize import NormalizationError, Normalizer, compute_stats

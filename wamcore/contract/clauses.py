@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from wamcore.adapter import BackboneAdapter, BackboneOutput, BatchError, CanonicalBatch, torch_dtype
 from wamcore.contract.strategies import BatchRecipe, batch_recipes, core_widths, hidden_sizes
-from wamcore.specs import FreezeSpec, QuerySlices
+from wamcore.specs import FreezeSpec, QueryLayout, QuerySlices
 
 
 class ContractViolation(AssertionError):
@@ -50,11 +50,11 @@ class ContractSubject:
         return self.adapter_cls.name
 
     def build(self, hidden_size: int | None = None, core_width: int | None = None, seed: int | None = None,
-              fresh: bool = False) -> BackboneAdapter:
-        key = (hidden_size, core_width, self.seed if seed is None else seed)
+              fresh: bool = False, layout: QueryLayout | None = None) -> BackboneAdapter:
+        key = (hidden_size, core_width, self.seed if seed is None else seed, layout)
         if fresh or key not in self._cache:
             spec = self.adapter_cls.tiny_spec(hidden_size=hidden_size, seed=key[2])
-            adapter = self.adapter_cls(spec, core_width=core_width)
+            adapter = self.adapter_cls(spec, layout=layout, core_width=core_width)
             adapter.eval()
             if fresh:
                 return adapter
@@ -90,16 +90,20 @@ def _violate(clause_key: str, detail: str) -> ContractViolation:
 # --------------------------------------------------------------------------- clause 1
 
 
+#: the default layout and one that changes both counts and the order
+LAYOUTS = (QueryLayout(), QueryLayout(num_latent_action=3, num_flow=5, order="flow_first"))
+
+
 def check_shapes(subject: ContractSubject, examples: int) -> dict[str, Any]:
-    adapter = subject.build()
-    layout = adapter.layout
-    d = adapter.core_width
-    dtype = torch_dtype(adapter.spec.dtype)
+    views = subject.adapter_cls.supported_views
 
     @_settings(examples)
-    @given(recipe=batch_recipes(adapter.supported_views))
-    def prop(recipe: BatchRecipe) -> None:
-        note(repr(recipe))
+    @given(recipe=batch_recipes(views), layout=st.sampled_from(LAYOUTS))
+    def prop(recipe: BatchRecipe, layout: QueryLayout) -> None:
+        note(f"{recipe!r}, {layout!r}")
+        adapter = subject.build(layout=None if layout == QueryLayout() else layout)
+        d = adapter.core_width
+        dtype = torch_dtype(adapter.spec.dtype)
         batch = recipe.build()
         out = _forward(adapter, batch)
         b = recipe.batch_size
@@ -426,6 +430,9 @@ def check_training_smoke(subject: ContractSubject, examples: int) -> dict[str, A
     for _ in range(6):
         out = adapter(batch)
         states = torch.cat([out.latent_action_states, out.flow_states], dim=1).float()
+        if not states.requires_grad:
+            adapter.eval()
+            raise _violate("training_smoke", "the query states carry no gradient (the graph is cut), so nothing can learn")
         loss = torch.nn.functional.mse_loss(states, target)
         opt.zero_grad(set_to_none=True)
         loss.backward()

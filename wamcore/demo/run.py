@@ -158,7 +158,7 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     dataset = out / "dataset"
     rec_spec = _record_spec(cfg)
     _say(1, total, f"recording expert demonstrations in the LIBERO simulator -> {dataset}")
-    record_dataset(make_expert_policy(), rec_spec, dataset, workers=cfg.workers, image_size=cfg.image_size)
+    record_dataset(make_expert_policy(), rec_spec, dataset, workers=cfg.workers)
     ds = LeRobotDataset(dataset)
     if ds.num_episodes <= cfg.val_episodes:
         raise RuntimeError(f"{dataset}: only {ds.num_episodes} successful episodes were recorded; the demo needs more "

@@ -14,6 +14,8 @@ from typing import Any, Iterable
 
 from wamcore.eval.spec import EvalSpec, spec_differences
 
+from wamcore.io import atomic_write_text  # noqa: F401  (re-exported)
+
 SPEC_FILE = "eval_spec.json"
 POLICY_FILE = "policy.json"
 Key = tuple[str, int, int]
@@ -21,15 +23,6 @@ Key = tuple[str, int, int]
 
 class ResultsError(ValueError):
     """A results folder that is inconsistent (spec mismatch, duplicated or unpaired keys)."""
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def key_of(rec: dict) -> Key:

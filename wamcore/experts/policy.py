@@ -178,6 +178,9 @@ class Phase:
     confirm: bool = False
     # Ends the move when the arm has stopped short of the goal (object resting on a surface).
     stall_ok: bool = False
+    # Integral action against the OSC's steady-state offset (grasp moves; with a load it
+    # only adds overshoot).
+    integrate: bool = False
 
 
 @dataclass
@@ -279,10 +282,12 @@ def _base_center(priv: dict[str, Any], obj: str) -> np.ndarray:
     return pos + mat @ pt
 
 
-def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = None) -> dict[str, Any]:
+def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = None,
+                place_xy: np.ndarray | None = None) -> dict[str, Any]:
     """Where and how to grasp ``obj`` from above: eef position, yaw, and for rim grasps the
     side ``ang`` (so the point follows the object as it moves). ``banned`` sides (angles
-    where an earlier try stalled or missed) are avoided."""
+    where an earlier try stalled or missed) are avoided; with ``place_xy`` the hand must also
+    be within reach where the object will be put down."""
     box = _box(priv, obj)
     eef_yaw = _yaw_of(np.asarray(priv["eef_mat"]))
     axes = box.horizontal_axes()
@@ -310,6 +315,7 @@ def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = Non
             rim = _rim_point(priv, obj, cand)
             p, zc = rim[:2], float(rim[2]) - 0.02
             cost = (_finger_cost(boxes, p, zc, u, inner=False) + _reach_cost(priv, p)
+                    + (0.0 if place_xy is None else _reach_cost(priv, np.asarray(place_xy) + p - c[:2]))
                     + 0.3 * np.linalg.norm(p - base)
                     + 0.05 * abs(_wrap(_closest_yaw(cand, eef_yaw) - eef_yaw)))
             if banned and any(abs(_wrap(cand - b)) < 0.6 for b in banned):
@@ -395,7 +401,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
     """Approach above, descend, grasp, lift, carry, lower, release, retreat."""
 
     def enter_approach(priv, mem):
-        mem["grasp"] = _grasp_plan(priv, obj, mem.get("_banned"))
+        mem["grasp"] = _grasp_plan(priv, obj, mem.get("_banned"), _place_spec(priv, obj, pred, target)["xy"])
         mem["obj_z0"] = _box(priv, obj).bottom
         mem["obj_xy0"] = _box(priv, obj).center[:2].copy()
 
@@ -482,11 +488,12 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
 
     return [
         Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
-        Phase("approach", OPEN, above, tol=0.015),
-        Phase("descend", OPEN, descend, tol=0.01, speed=0.6, confirm=True, check=check_descend),
+        Phase("approach", OPEN, above, tol=0.015, integrate=True),
+        Phase("descend", OPEN, descend, tol=0.01, speed=0.6, confirm=True, check=check_descend,
+              integrate=True),
         Phase("grasp", CLOSE, None, steps=14),
         Phase("lift", CLOSE, lift, tol=0.02, on_enter=enter_lift, check=check_lift),
-        Phase("carry", CLOSE, carry, tol=0.012, confirm=True),
+        Phase("carry", CLOSE, carry, tol=0.015, confirm=True),
         Phase("lower_fast", CLOSE, lower_fast, tol=0.015, confirm=True),
         Phase("lower", CLOSE, lower, tol=0.008, speed=0.5, confirm=True, stall_ok=True),
         Phase("release", OPEN, None, steps=10),
@@ -642,10 +649,9 @@ class _Episode:
             if (reached and (not ph.confirm or t.measured)) or stalled:
                 self._advance(t)
                 continue
-            if (t.measured and t.count > 8 and np.linalg.norm(t.vel) < 0.03
+            if (ph.integrate and t.measured and t.count > 8 and np.linalg.norm(t.vel) < 0.03
                     and np.linalg.norm(err) > 0.5 * ph.tol):
-                # A lowering that stalls on its support keeps its z error: integrate xy only.
-                t.integ = np.clip(t.integ + 0.4 * (err * [1.0, 1.0, 0.0] if ph.stall_ok else err), -0.05, 0.05)
+                t.integ = np.clip(t.integ + 0.4 * err, -0.05, 0.05)
             t.measured = False
             t.count += 1
             # Proportional velocity command: full speed beyond ~4 cm, slowing near the goal.

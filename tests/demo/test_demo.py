@@ -1,0 +1,59 @@
+"""The main job at CI size: every stage runs for real, and the report holds every artefact."""
+
+import json
+
+import av
+import pytest
+
+from wamcore.cli.main import main
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run"
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["demo", "--size", "ci", "--out", str(out)]) == 0
+    return out, buf.getvalue()
+
+
+def test_report_holds_every_artefact(demo):
+    out, printed = demo
+    report = out / "report"
+    for name in ("config.json", "stage1_metrics.jsonl", "stage2_metrics.jsonl", "losses.png", "eval_summary.md",
+                 "rollout.mp4", "features_pca.png", "verify.txt", "demo.json", "stage1_heldout.json"):
+        path = report / name
+        assert path.is_file() and path.stat().st_size > 0, name
+        assert str(path) in printed or name in ("stage1_metrics.jsonl", "stage1_heldout.json"), name
+    for png in ("losses.png", "features_pca.png"):
+        assert (report / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    config = json.loads((report / "config.json").read_text())
+    assert config["policy"]["backbone"]["adapter"] == "qwen35"
+    metrics = [json.loads(x) for x in (report / "stage2_metrics.jsonl").read_text().splitlines()]
+    assert metrics[-1]["step"] == config["stage2"]["steps"]
+    assert "| libero_object |" in (report / "eval_summary.md").read_text()
+    with av.open(str(report / "rollout.mp4")) as video:
+        frames = list(video.decode(video=0))
+    assert frames and frames[0].width == 2 * frames[0].height  # both views side by side
+    facts = json.loads((report / "demo.json").read_text())
+    assert facts["verify_ok"] and facts["episodes_recorded"] >= 2
+    assert {"future_mse_decoder", "future_mse_copy_current"} <= set(facts["stage1_heldout"])
+
+
+def test_exported_policy_passes_verify(demo):
+    out, _ = demo
+    checkpoint = sorted((out / "stage2" / "checkpoints").iterdir())[-1]
+    assert main(["verify", str(checkpoint), str(out / "export")]) == 0
+
+
+def test_dataset_is_a_lerobot_v3_dataset_of_successful_expert_episodes(demo):
+    from wamcore.data.lerobot import LeRobotDataset
+
+    ds = LeRobotDataset(out_dataset := demo[0] / "dataset")
+    info = json.loads((out_dataset / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 20
+    assert all(ep.get("success", True) for ep in ds.episodes)
+    assert set(ds.camera_keys) == {"observation.images.image", "observation.images.wrist_image"}
