@@ -10,7 +10,7 @@ def test_extract_keys_and_values_for_libero_object(object_env):
     env.reset()
     env.set_init_state(init[0])
     d = extract(env)
-    for key in ("eef_pos", "eef_mat", "eef_vel", "eef_quat", "gripper_qpos", "bodies", "sites",
+    for key in ("robot_base_pos", "eef_pos", "eef_mat", "eef_vel", "eef_quat", "gripper_qpos", "bodies", "sites",
                 "articulation", "goal", "initial_state", "obj_of_interest", "language",
                 "problem_name", "success"):
         assert key in d, key
@@ -27,6 +27,12 @@ def test_extract_keys_and_values_for_libero_object(object_env):
     np.testing.assert_allclose(d["eef_mat"] @ d["eef_mat"].T, np.eye(3), atol=1e-6)
     assert d["eef_mat"][2, 2] < -0.9  # gripper points down at the start
     assert d["success"] is False
+    # Per-geom world boxes: the soup's geoms surround its body origin; the robot base is the
+    # robosuite root body.
+    gb = soup["geom_boxes"]
+    assert gb.ndim == 2 and gb.shape[1] == 6 and len(gb) >= 1 and np.all(gb[:, 3:] >= gb[:, :3])
+    assert np.all(gb[:, :3].min(0) <= soup["pos"]) and np.all(gb[:, 3:].max(0) >= soup["pos"])
+    np.testing.assert_allclose(d["robot_base_pos"], sim.data.body_xpos[sim.model.body_name2id("robot0_base")])
     # Crosses process boundaries: only plain data inside.
     assert pickle.loads(pickle.dumps(d))["goal"] == d["goal"]
 

@@ -20,7 +20,7 @@ def register(sub) -> None:
     p.add_argument("--trials", type=int, help="trials per task (init states 0..N-1)")
     p.add_argument("--max-steps", type=int, help="policy steps per episode before a failure is declared")
     p.add_argument("--after-success-steps", type=int, default=None,
-                   help="most steps run after the first success (release and retreat; default 60)")
+                   help="most steps run after the first success (release and retreat; default 120)")
     p.add_argument("--no-stop-on-done", action="store_true",
                    help="always run the full --after-success-steps, even when the policy reports it is done")
     p.add_argument("--keep-failures", action="store_true", help="keep failed episodes too, with success=false")

@@ -46,13 +46,13 @@ class RecordError(ValueError):
 class RecordOptions(StrictModel):
     """How episodes become demonstrations; saved in ``meta/wamcore_record.json``.
 
-    ``after_success_steps``: the most steps run after the first success (the expert needs about
-    35 on libero_object to release and retreat). ``stop_on_policy_done``: end earlier once the
+    ``after_success_steps``: the most steps run after the first success (the scripted expert
+    needs 35-80 on libero_object to release and retreat, more when a grasp is retried). ``stop_on_policy_done``: end earlier once the
     policy's ``status(episode_id)`` says it is no longer running. ``keep_failures``: keep failed
     episodes too (episode column ``success`` = false); by default only successes are written.
     """
 
-    after_success_steps: NonNegativeInt = 60
+    after_success_steps: NonNegativeInt = 120
     stop_on_policy_done: bool = True
     keep_failures: bool = False
     fps: Literal[20] = CONTROL_HZ

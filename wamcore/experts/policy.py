@@ -12,6 +12,12 @@ planned by rolling the phases forward on a predicted end-effector track; the nex
 ``predict`` works out from ``obs.steps`` how many of those actions were executed and
 re-anchors on the measured state. Every skill ends with release and retreat, so the
 motion finishes cleanly even when the goal predicate fires earlier.
+
+Grasps: objects narrower than the open fingers are taken across their narrow side; wide
+open ones (bowls, plates) by the rim, on the side whose fingers clear every other collision
+geom, that the arm can reach both at the object and where it will be set down, and that
+has not failed before in this episode (a stalled or missed try bans its side). The rim
+point is computed in the body frame, so it follows a tilted or sliding bowl.
 """
 
 from __future__ import annotations
@@ -336,20 +342,6 @@ def _grasp_point(priv: dict[str, Any], obj: str, g: dict[str, Any]) -> tuple[np.
     return rim[:2], float(rim[2]) - 0.02
 
 
-def _clearance_cost(priv: dict[str, Any], obj: str, p: np.ndarray) -> float:
-    """Penalty for a grasp point near other bodies (finger collisions)."""
-    cost = 0.0
-    for name in priv["bodies"]:
-        if name == obj:
-            continue
-        b = _box(priv, name)
-        d = np.maximum(np.abs(p - b.center[:2]) - b.half[:2], 0.0)
-        dist = float(np.linalg.norm(d))
-        if dist < 0.06:
-            cost += (0.06 - dist) * 10.0
-    return cost
-
-
 def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[str, Any]:
     """Where the held object's centre (xy) and bottom (z) should go."""
     if target in priv["bodies"]:
@@ -494,7 +486,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         Phase("grasp", CLOSE, None, steps=14),
         Phase("lift", CLOSE, lift, tol=0.02, on_enter=enter_lift, check=check_lift),
         Phase("carry", CLOSE, carry, tol=0.015, confirm=True),
-        Phase("lower_fast", CLOSE, lower_fast, tol=0.015, confirm=True),
+        Phase("lower_fast", CLOSE, lower_fast, tol=0.015, confirm=True, stall_ok=True),
         Phase("lower", CLOSE, lower, tol=0.008, speed=0.5, confirm=True, stall_ok=True),
         Phase("release", OPEN, None, steps=10),
         Phase("retreat", OPEN, retreat, tol=0.02),
@@ -667,7 +659,8 @@ class _Episode:
             if t.count > 60 and ph.name in ("approach", "descend"):
                 t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
                 _restart_mem(self.mem[t.skill])
-            elif t.count > 200:
+            elif t.count > 200 or (ph.stall_ok and t.count > 60):
+                # a lowering that has not arrived in 3 s rests on something: let go
                 self._advance(t)
             return a
         return a
