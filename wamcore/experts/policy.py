@@ -187,6 +187,9 @@ class Phase:
     # Integral action against the OSC's steady-state offset (grasp moves; with a load it
     # only adds overshoot).
     integrate: bool = False
+    # With z_tol, ``tol`` bounds the horizontal error only and z_tol the height: above a
+    # grasp the height matters little, and high up the arm sags a few cm.
+    z_tol: float | None = None
 
 
 @dataclass
@@ -221,6 +224,7 @@ _FINGER_Z = (-0.012, 0.01, 0.035, 0.06)
 # Horizontal reach from the robot base beyond which the arm stalls with the gripper down
 # (measured: 0.75 m reached, 0.81 m not, at table height).
 MAX_REACH = 0.76
+REACH_SOFT = 0.73  # beyond this, far moves overshoot and a rim grasp point is pulled in
 MIN_REACH = 0.33  # closer in, the wrist cannot point down at table height
 
 
@@ -249,13 +253,36 @@ def _finger_cost(boxes: np.ndarray, p: np.ndarray, z: float, u: np.ndarray, inne
     lo, hi = boxes[None, :, :3], boxes[None, :, 3:]
     d = np.maximum(np.maximum(lo - pts[:, None], pts[:, None] - hi), 0.0)
     dist = np.linalg.norm(d, axis=-1).min(axis=1)
-    return float(np.sum(np.maximum(0.015 - dist, 0.0)) * 60.0)
+    # near misses cost a little, a finger inside a geom a lot (more than any reach cost)
+    return float(np.sum(np.maximum(0.015 - dist, 0.0)) * 60.0 + 2.0 * np.sum(dist < 0.002))
 
 
-def _reach_cost(priv: dict[str, Any], p: np.ndarray) -> float:
+def _reach_cost(priv: dict[str, Any], p: np.ndarray, limit: float = MAX_REACH) -> float:
     base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
     r = float(np.linalg.norm(p - base))
-    return 20.0 * (max(r - MAX_REACH, 0.0) + max(MIN_REACH - r, 0.0))
+    return 20.0 * (max(r - limit, 0.0) + max(MIN_REACH - r, 0.0))
+
+
+def _soft_reach(z: float) -> float:
+    """REACH_SOFT at table height, less higher up (a bowl on the cabinet: the arm locked up
+    at 0.75 m out and 1.24 m high with the gripper down)."""
+    return REACH_SOFT - 0.25 * max(z - 1.0, 0.0)
+
+
+def _within_reach(priv: dict[str, Any], target: np.ndarray, margin: float = 0.01,
+                  max_pull: float = 0.015) -> np.ndarray:
+    """``target`` pulled towards the robot base (by at most ``max_pull``: LIBERO's On needs the
+    centres within 3 cm) so that its horizontal reach is at most MAX_REACH - margin: a
+    stretched arm commanded further out hits a joint limit and freezes."""
+    base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+    d = target[:2] - base
+    r = float(np.linalg.norm(d))
+    limit = MAX_REACH - margin
+    if r <= limit:
+        return target
+    out = target.copy()
+    out[:2] = base + d * (max(limit, r - max_pull) / r)
+    return out
 
 
 def _rim_point(priv: dict[str, Any], obj: str, ang: float, inset: float = 0.012) -> np.ndarray:
@@ -318,10 +345,10 @@ def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = Non
         for cand in np.linspace(0, 2 * math.pi, 24, endpoint=False):
             cand = float(cand)
             u = np.array([math.cos(cand), math.sin(cand)])
-            rim = _rim_point(priv, obj, cand)
-            p, zc = rim[:2], float(rim[2]) - 0.02
-            cost = (_finger_cost(boxes, p, zc, u, inner=False) + _reach_cost(priv, p)
-                    + (0.0 if place_xy is None else _reach_cost(priv, np.asarray(place_xy) + p - c[:2]))
+            p, zc = _rim_grasp(priv, obj, cand)
+            cost = (_finger_cost(boxes, p, zc, u, inner=False) + _reach_cost(priv, p, _soft_reach(zc))
+                    + (0.0 if place_xy is None
+                       else _reach_cost(priv, np.asarray(place_xy) + p - c[:2], REACH_SOFT))
                     + 0.3 * np.linalg.norm(p - base)
                     + 0.05 * abs(_wrap(_closest_yaw(cand, eef_yaw) - eef_yaw)))
             if banned and any(abs(_wrap(cand - b)) < 0.6 for b in banned):
@@ -334,12 +361,25 @@ def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = Non
     return {"xy": np.asarray(xy, dtype=np.float64), "z": float(z), "yaw": float(yaw), "ang": ang}
 
 
+def _rim_grasp(priv: dict[str, Any], obj: str, ang: float) -> tuple[np.ndarray, float]:
+    """Grasp point (xy, z) for the rim side ``ang``. Beyond REACH_SOFT it slides towards the
+    robot, up to 2.5 cm (past the wall's outer face: the fingers still straddle the wall),
+    because a stretched arm overshoots and locks up."""
+    rim = _rim_point(priv, obj, ang)
+    p = rim[:2].copy()
+    base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+    r = float(np.linalg.norm(p - base))
+    pull = min(max(r - _soft_reach(float(rim[2])), 0.0), 0.025)
+    if pull > 0:
+        p = p - pull * (p - base) / r
+    return p, float(rim[2]) - 0.02
+
+
 def _grasp_point(priv: dict[str, Any], obj: str, g: dict[str, Any]) -> tuple[np.ndarray, float]:
     """Current grasp (xy, z): rim grasps follow the object's pose."""
     if g.get("ang") is None:
         return g["xy"], g["z"]
-    rim = _rim_point(priv, obj, g["ang"])
-    return rim[:2], float(rim[2]) - 0.02
+    return _rim_grasp(priv, obj, g["ang"])
 
 
 def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[str, Any]:
@@ -351,7 +391,8 @@ def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[
         # the robot, still well inside the target's footprint.
         base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
         r = float(np.linalg.norm(xy - base))
-        shift = min(max(r - (MAX_REACH - 0.03), 0.0), 0.35 * float(min(tb.half[:2])))
+        # (On needs the centres within 3 cm, so at most 1 cm)
+        shift = min(max(r - (MAX_REACH - 0.03), 0.0), 0.01, 0.35 * float(min(tb.half[:2])))
         if shift > 0:
             xy = xy - shift * (xy - base) / r
         return {"xy": xy, "bottom": tb.top + 0.01, "top": tb.top}
@@ -461,11 +502,11 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
 
     def carry(priv, mem):
         t = _eef_target_for(priv, mem, 0.0)
-        return np.array([t[0], t[1], mem["carry_z"]]), mem["yaw_hold"]
+        return _within_reach(priv, np.array([t[0], t[1], mem["carry_z"]])), mem["yaw_hold"]
 
     def lower(priv, mem):
         spec = mem["place"]
-        return _eef_target_for(priv, mem, spec["bottom"]), mem["yaw_hold"]
+        return _within_reach(priv, _eef_target_for(priv, mem, spec["bottom"])), mem["yaw_hold"]
 
     def lower_fast(priv, mem):
         # Full speed down to 5 cm above the drop height, then the slow final lowering.
@@ -480,7 +521,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
 
     return [
         Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
-        Phase("approach", OPEN, above, tol=0.015, integrate=True),
+        Phase("approach", OPEN, above, tol=0.012, z_tol=0.03, confirm=True, integrate=True),
         Phase("descend", OPEN, descend, tol=0.01, speed=0.6, confirm=True, check=check_descend,
               integrate=True),
         Phase("grasp", CLOSE, None, steps=14),
@@ -633,7 +674,9 @@ class _Episode:
             rot_err = _rotvec(_down_mat(goal_yaw) @ t.mat.T)
             # Tilt sags by up to ~0.14 rad far out and high up; a few degrees of tilt do not
             # matter for a grasp from above, the yaw does.
-            reached = (np.linalg.norm(err) < ph.tol and abs(rot_err[2]) < 0.08
+            close = (np.linalg.norm(err) < ph.tol if ph.z_tol is None
+                     else np.linalg.norm(err[:2]) < ph.tol and abs(err[2]) < ph.z_tol)
+            reached = (close and abs(rot_err[2]) < 0.08
                        and np.linalg.norm(rot_err[:2]) < 0.16
                        and (not ph.confirm or np.linalg.norm(t.vel) < 0.05))
             stalled = (ph.stall_ok and t.measured and t.count > 12
