@@ -224,21 +224,51 @@ _FINGER_Z = (-0.012, 0.01, 0.035, 0.06)
 # Horizontal reach from the robot base beyond which the arm stalls with the gripper down
 # (measured: 0.75 m reached, 0.81 m not, at table height).
 MAX_REACH = 0.76
+FAR_REACH = 0.70  # beyond this, moves brake from further out
 REACH_SOFT = 0.73  # beyond this, far moves overshoot and a rim grasp point is pulled in
 MIN_REACH = 0.33  # closer in, the wrist cannot point down at table height
 
 
+def _as_obbs(boxes: np.ndarray) -> np.ndarray:
+    """Oriented boxes (n, 15): centre, rotation row-major, half extents; axis-aligned rows
+    (n, 6: lo xyz, hi xyz) are converted."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.size == 0:
+        return np.zeros((0, 15))
+    if boxes.shape[-1] == 15:
+        return boxes.reshape(-1, 15)
+    boxes = boxes.reshape(-1, 6)
+    eye = np.tile(np.eye(3).ravel(), (len(boxes), 1))
+    return np.concatenate([(boxes[:, :3] + boxes[:, 3:]) / 2, eye, (boxes[:, 3:] - boxes[:, :3]) / 2], axis=1)
+
+
+def _obb_distance(obbs: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Distance (P, N) from each point to each oriented box (0 inside)."""
+    rot = obbs[:, 3:12].reshape(-1, 3, 3)
+    local = np.einsum("nji,pnj->pni", rot, pts[:, None, :] - obbs[None, :, :3])
+    return np.linalg.norm(np.maximum(np.abs(local) - obbs[None, :, 12:], 0.0), axis=-1)
+
+
 def _obstacle_boxes(priv: dict[str, Any], exclude: str) -> np.ndarray:
-    rows = [np.asarray(b.get("geom_boxes", np.zeros((0, 6)))).reshape(-1, 6)
+    """Oriented boxes of every other body's collision geoms, less those around ``exclude``'s
+    centre (a container's own box says nothing about where its walls are)."""
+    rows = [_as_obbs(b["geom_obbs"] if "geom_obbs" in b else b.get("geom_boxes", np.zeros((0, 6))))
             for n, b in priv["bodies"].items() if n != exclude]
-    return np.concatenate(rows) if rows else np.zeros((0, 6))
+    boxes = np.concatenate(rows) if rows else np.zeros((0, 15))
+    if exclude in priv["bodies"] and len(boxes):
+        c = _box(priv, exclude).center
+        boxes = boxes[_obb_distance(boxes, c[None])[0] > 0.0]
+    return boxes
 
 
 def _finger_cost(boxes: np.ndarray, p: np.ndarray, z: float, u: np.ndarray, inner: bool) -> float:
-    """Collision penalty of the open fingers at grasp point (p, z) closing along ``u``.
+    """Collision penalty of the open fingers at grasp point (p, z) closing along ``u``;
+    ``boxes`` oriented (n, 15) or axis-aligned (n, 6).
 
-    ``inner`` also checks the finger on the -u side (false for rim grasps, where that finger
-    goes inside the object itself)."""
+    ``inner`` also checks the finger on the -u side. For rim grasps that finger goes inside
+    the object, which is not among ``boxes``, but another body can overhang it (a bowl in a
+    drawer, under the cabinet top)."""
+    boxes = _as_obbs(boxes)
     if boxes.size == 0:
         return 0.0
     v = np.array([-u[1], u[0]])
@@ -249,12 +279,9 @@ def _finger_cost(boxes: np.ndarray, p: np.ndarray, z: float, u: np.ndarray, inne
                 xy = p + sgn * a * u + b * v
                 for dz in _FINGER_Z:
                     pts.append((xy[0], xy[1], z + dz))
-    pts = np.asarray(pts)
-    lo, hi = boxes[None, :, :3], boxes[None, :, 3:]
-    d = np.maximum(np.maximum(lo - pts[:, None], pts[:, None] - hi), 0.0)
-    dist = np.linalg.norm(d, axis=-1).min(axis=1)
+    dist = _obb_distance(boxes, np.asarray(pts)).min(axis=1)
     # near misses cost a little, a finger inside a geom a lot (more than any reach cost)
-    return float(np.sum(np.maximum(0.015 - dist, 0.0)) * 60.0 + 2.0 * np.sum(dist < 0.002))
+    return float(np.sum(np.maximum(0.02 - dist, 0.0)) * 60.0 + 2.0 * np.sum(dist < 0.002))
 
 
 def _reach_cost(priv: dict[str, Any], p: np.ndarray, limit: float = MAX_REACH) -> float:
@@ -346,7 +373,7 @@ def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = Non
             cand = float(cand)
             u = np.array([math.cos(cand), math.sin(cand)])
             p, zc = _rim_grasp(priv, obj, cand)
-            cost = (_finger_cost(boxes, p, zc, u, inner=False) + _reach_cost(priv, p, _soft_reach(zc))
+            cost = (_finger_cost(boxes, p, zc, u, inner=True) + _reach_cost(priv, p, _soft_reach(zc))
                     + (0.0 if place_xy is None
                        else _reach_cost(priv, np.asarray(place_xy) + p - c[:2], REACH_SOFT))
                     + 0.3 * np.linalg.norm(p - base)
@@ -413,19 +440,32 @@ def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[
 
 
 def _path_top(priv: dict[str, Any], exclude: str, a: np.ndarray, b: np.ndarray, margin: float) -> float:
-    """Highest body top within ``margin`` of the xy segment a-b."""
+    """Highest top of the collision geoms within ``margin`` (horizontally) of the xy segment
+    a-b. Per geom, with oriented boxes where known: a rotated cabinet's body box also covers
+    the open drawer and the floor beside it."""
     top = -np.inf
-    ab = b - a
-    n = float(ab @ ab)
-    for name in priv["bodies"]:
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    steps = max(2, int(np.ceil(float(np.linalg.norm(b - a)) / 0.01)) + 1)
+    seg = a[None] + np.linspace(0.0, 1.0, steps)[:, None] * (b - a)[None]
+    for name, body in priv["bodies"].items():
         if name == exclude:
+            continue
+        if "geom_obbs" in body and len(body["geom_obbs"]):
+            obbs = _as_obbs(body["geom_obbs"])
+            rot = obbs[:, 3:12].reshape(-1, 3, 3)
+            d3 = np.zeros((steps, len(obbs), 3))
+            d3[:, :, :2] = seg[:, None, :] - obbs[None, :, :2]
+            local = np.einsum("nji,pnj->pni", rot, d3)
+            dist = np.linalg.norm(np.maximum(np.abs(local) - obbs[None, :, 12:], 0.0), axis=-1).min(0)
+            near = dist < margin
+            if near.any():
+                tops = obbs[:, 2] + np.einsum("nj,nj->n", np.abs(rot[:, 2, :]), obbs[:, 12:])
+                top = max(top, float(tops[near].max()))
             continue
         box = _box(priv, name)
         c = box.center[:2]
-        t = 0.0 if n < 1e-12 else float(np.clip((c - a) @ ab / n, 0.0, 1.0))
-        q = a + t * ab
-        d = np.maximum(np.abs(q - c) - box.half[:2], 0.0)
-        if float(np.linalg.norm(d)) < margin:
+        d = np.maximum(np.abs(seg - c) - box.half[:2], 0.0)
+        if float(np.linalg.norm(d, axis=1).min()) < margin:
             top = max(top, box.top)
     return float(top)
 
@@ -472,11 +512,14 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         eef = np.asarray(priv["eef_pos"])
         spec = _place_spec(priv, obj, pred, target)
         mem["place"] = spec
-        clear = max(_path_top(priv, obj, box.center[:2], spec["xy"], 0.10), spec["top"])
+        # bodies within the object's own half width (+2 cm) of the straight path count
+        margin = float(max(box.half[:2])) + 0.02
+        clear = max(_path_top(priv, obj, box.center[:2], spec["xy"], margin), spec["top"])
         # Object bottom clears everything on the way by 4 cm.
         mem["carry_z"] = float(eef[2] + max(clear + 0.05 - box.bottom, 0.10))
         mem["lift_xy"] = eef[:2].copy()
         mem["lift_z0"] = float(eef[2])
+        mem["hold_dz"] = float(eef[2] - box.bottom)
         mem["yaw_hold"] = _yaw_of(np.asarray(priv["eef_mat"]))
 
     def lift(priv, mem):
@@ -487,6 +530,13 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         if float(priv["eef_pos"][2]) < mem["lift_z0"] + 0.05:
             return None
         if _box(priv, obj).bottom < mem["obj_z0"] + 0.025:
+            return "regrasp"
+        return None
+
+    def check_carry(priv, mem):
+        # The object hangs from the hand as it did at the lift; one that slipped out of a
+        # short lift (which can end inside one chunk) hangs lower or lies below.
+        if float(priv["eef_pos"][2]) - _box(priv, obj).bottom > mem["hold_dz"] + 0.04:
             return "regrasp"
         return None
 
@@ -526,7 +576,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
               integrate=True),
         Phase("grasp", CLOSE, None, steps=14),
         Phase("lift", CLOSE, lift, tol=0.02, on_enter=enter_lift, check=check_lift),
-        Phase("carry", CLOSE, carry, tol=0.015, confirm=True),
+        Phase("carry", CLOSE, carry, tol=0.015, confirm=True, check=check_carry),
         Phase("lower_fast", CLOSE, lower_fast, tol=0.015, confirm=True, stall_ok=True),
         Phase("lower", CLOSE, lower, tol=0.008, speed=0.5, confirm=True, stall_ok=True),
         Phase("release", OPEN, None, steps=10),
@@ -689,8 +739,11 @@ class _Episode:
                 t.integ = np.clip(t.integ + 0.4 * err, -0.05, 0.05)
             t.measured = False
             t.count += 1
-            # Proportional velocity command: full speed beyond ~4 cm, slowing near the goal.
-            vel = np.clip((err + t.integ) * 20.0, -ph.speed, ph.speed)
+            # Proportional velocity command: full speed beyond ~5 cm, slowing near the goal;
+            # near the reach limit the stretched arm carries more momentum, so brake earlier.
+            base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+            far = float(np.linalg.norm(goal_pos[:2] - base)) > FAR_REACH
+            vel = np.clip((err + t.integ) * (10.0 if far else 20.0), -ph.speed, ph.speed)
             n = np.linalg.norm(vel)
             if n > ph.speed:
                 vel *= ph.speed / n

@@ -48,9 +48,12 @@ def _subtree_bodies(model: Any, root: int) -> list[int]:
     return out
 
 
-def _body_bbox(sim: Any, root: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Axis-aligned box of the collision geoms of a body subtree, in the root body frame,
-    and the world-frame axis-aligned box of each of those geoms as rows (lo xyz, hi xyz)."""
+def _body_bbox(sim: Any, root: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Axis-aligned box of the collision geoms of a body subtree, in the root body frame;
+    the world-frame axis-aligned box of each of those geoms as rows (lo xyz, hi xyz); and
+    each geom's oriented box as rows (centre xyz, rotation row-major 9, half extents 3).
+    The oriented boxes matter for thin rotated panels (drawer walls), whose axis-aligned
+    boxes swell to fill the drawer."""
     m, d = sim.model, sim.data
     bodies = set(_subtree_bodies(m, root))
     r_pos = np.asarray(d.body_xpos[root])
@@ -58,6 +61,7 @@ def _body_bbox(sim: Any, root: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     geoms: list[np.ndarray] = []
+    obbs: list[np.ndarray] = []
     aabb = np.asarray(m.geom_aabb) if hasattr(m, "geom_aabb") else None
     for g in range(m.ngeom):
         if int(m.geom_bodyid[g]) not in bodies:
@@ -73,12 +77,14 @@ def _body_bbox(sim: Any, root: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h + c
         world = corners @ g_mat.T + g_pos
         geoms.append(np.concatenate([world.min(0), world.max(0)]))
+        obbs.append(np.concatenate([g_pos + g_mat @ c, g_mat.ravel(), h]))
         local = (world - r_pos) @ r_mat
         lo = np.minimum(lo, local.min(0))
         hi = np.maximum(hi, local.max(0))
     if not np.all(np.isfinite(lo)):
         lo = hi = np.zeros(3)
-    return lo, hi, np.asarray(geoms, dtype=np.float64).reshape(-1, 6)
+    return (lo, hi, np.asarray(geoms, dtype=np.float64).reshape(-1, 6),
+            np.asarray(obbs, dtype=np.float64).reshape(-1, 15))
 
 
 def _joint_qpos(sim: Any, joints: list[str] | None) -> np.ndarray:
@@ -97,7 +103,7 @@ def extract(env: Any) -> dict[str, Any]:
     Keys: ``eef_pos`` (3,), ``eef_mat`` (3, 3), ``eef_vel`` (3,) (m/s) of the OSC control
     site, ``eef_quat``
     (xyzw), ``gripper_qpos`` (2,), ``bodies`` {name: {pos, quat (wxyz), mat, bbox_lo,
-    bbox_hi (root-body frame), geom_boxes (n, 6) world boxes of its collision geoms, is_fixture, joint_qpos, category}}, ``sites`` {region:
+    bbox_hi (root-body frame), geom_boxes (n, 6) world boxes of its collision geoms, geom_obbs (n, 15) their oriented boxes (centre, rotation row-major, half extents), is_fixture, joint_qpos, category}}, ``sites`` {region:
     {pos, mat, size, parent, is_zone}}, ``goal`` (list of [predicate, args...]),
     ``robot_base_pos`` (3,), ``initial_state``, ``obj_of_interest``, ``language``, ``problem_name``,
     ``articulation`` {name: {open_ranges, close_ranges, turnon_ranges, turnoff_ranges}},
@@ -124,7 +130,7 @@ def extract(env: Any) -> dict[str, Any]:
                 continue
             bid = e.obj_body_id[name]
             quat = np.array(sim.data.body_xquat[bid], dtype=np.float64)
-            lo, hi, geom_boxes = _body_bbox(sim, bid)
+            lo, hi, geom_boxes, geom_obbs = _body_bbox(sim, bid)
             bodies[name] = {
                 "pos": np.array(sim.data.body_xpos[bid], dtype=np.float64),
                 "quat": quat,
@@ -132,6 +138,7 @@ def extract(env: Any) -> dict[str, Any]:
                 "bbox_lo": lo,
                 "bbox_hi": hi,
                 "geom_boxes": geom_boxes,
+                "geom_obbs": geom_obbs,
                 "is_fixture": bool(is_fixture),
                 "category": str(getattr(obj, "category_name", "")),
                 "joint_qpos": _joint_qpos(sim, list(getattr(obj, "joints", []) or [])),
