@@ -3,15 +3,23 @@
 import math
 
 import numpy as np
+import pytest
 
 from wamcore.experts.policy import (
     MAX_REACH,
+    REACH_SOFT,
+    _as_obbs,
     _base_center,
     _expmap,
     _finger_cost,
     _grasp_plan,
+    _obb_distance,
+    _obstacle_boxes,
+    _path_top,
     _restart_mem,
     _rim_point,
+    _soft_reach,
+    _within_reach,
 )
 
 
@@ -73,3 +81,57 @@ def test_failed_side_is_banned_on_retry():
     again = _grasp_plan(priv, "bowl", mem["_banned"])
     d = abs((again["ang"] - first + math.pi) % (2 * math.pi) - math.pi)
     assert d >= 0.6
+
+
+def _panel_obb(center, yaw, half):
+    """An oriented box row (centre, rotation row-major, half extents) turned by ``yaw``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.concatenate([np.asarray(center, float), rot.ravel(), np.asarray(half, float)])
+
+
+def test_oriented_box_distance_is_tighter_than_its_axis_aligned_box():
+    # A 20 cm x 6 mm wall turned 45 degrees: its axis-aligned box is 14 cm square.
+    wall = _panel_obb([0.0, 0.0, 1.0], math.pi / 4, [0.10, 0.003, 0.05])[None]
+    on_wall = np.array([[0.05, 0.05, 1.0]])
+    corner = np.array([[0.06, -0.06, 1.0]])  # inside the axis-aligned box, 8.5 cm off the wall
+    assert _obb_distance(wall, on_wall)[0, 0] == 0.0
+    np.testing.assert_allclose(_obb_distance(wall, corner)[0, 0], 0.06 * math.sqrt(2) - 0.003, atol=1e-9)
+    # axis-aligned rows convert to the same distances as before
+    aabb = np.array([[0.04, -0.1, 0.85, 0.06, 0.1, 1.0]])
+    np.testing.assert_allclose(_obb_distance(_as_obbs(aabb), np.array([[0.0, 0.0, 0.9]]))[0, 0], 0.04)
+
+
+def test_path_top_counts_geoms_near_the_path_only():
+    # A tall panel turned 45 degrees about (0, 0.1): the path ends 7 mm from a corner of
+    # its axis-aligned box but about 10 cm from the panel itself.
+    panel = _bowl([0.0, 0.0, 0.9])
+    panel["geom_obbs"] = _panel_obb([0.0, 0.10, 1.0], math.pi / 4, [0.10, 0.003, 0.10])[None]
+    priv = _priv({"bowl": _bowl([0.07, -0.3, 0.9]), "panel": panel})
+    a, b = np.array([0.07, -0.05]), np.array([0.07, 0.02])
+    assert _path_top(priv, "bowl", a, b, margin=0.02) == -np.inf
+    assert _path_top(priv, "bowl", a, b, margin=0.12) == pytest.approx(1.1)
+
+
+def test_container_box_around_the_object_is_not_an_obstacle():
+    bowl = _bowl([0.0, 0.0, 0.9])
+    drawer = _bowl([0.0, 0.0, 0.85])
+    drawer["geom_obbs"] = np.stack([
+        _panel_obb([0.0, 0.0, 0.93], 0.0, [0.15, 0.15, 0.05]),  # mesh box holding the bowl
+        _panel_obb([0.15, 0.0, 0.93], 0.0, [0.003, 0.15, 0.05]),  # a wall
+    ])
+    boxes = _obstacle_boxes(_priv({"bowl": bowl, "drawer": drawer}), "bowl")
+    assert len(boxes) == 1 and boxes[0, 0] == pytest.approx(0.15)
+
+
+def test_targets_beyond_reach_are_pulled_in_a_little():
+    priv = _priv({})
+    base = priv["robot_base_pos"][:2]
+    near = np.array([-0.2, 0.1, 1.0])
+    np.testing.assert_array_equal(_within_reach(priv, near), near)
+    far = np.array([base[0] + MAX_REACH + 0.05, 0.0, 1.0])
+    pulled = _within_reach(priv, far)
+    assert pulled[2] == far[2] and far[0] - pulled[0] == pytest.approx(0.015)  # at most 1.5 cm
+    just = np.array([base[0] + MAX_REACH, 0.0, 1.0])
+    assert np.linalg.norm(_within_reach(priv, just)[:2] - base) == pytest.approx(MAX_REACH - 0.01)
+    assert _soft_reach(1.2) < _soft_reach(1.0) == REACH_SOFT

@@ -32,6 +32,14 @@ def test_extract_keys_and_values_for_libero_object(object_env):
     gb = soup["geom_boxes"]
     assert gb.ndim == 2 and gb.shape[1] == 6 and len(gb) >= 1 and np.all(gb[:, 3:] >= gb[:, :3])
     assert np.all(gb[:, :3].min(0) <= soup["pos"]) and np.all(gb[:, 3:].max(0) >= soup["pos"])
+    # Oriented boxes: one per geom, orthonormal rotations, each inside its world box.
+    ob = soup["geom_obbs"]
+    assert ob.shape == (len(gb), 15)
+    rot = ob[:, 3:12].reshape(-1, 3, 3)
+    np.testing.assert_allclose(rot @ np.transpose(rot, (0, 2, 1)), np.broadcast_to(np.eye(3), rot.shape), atol=1e-6)
+    reach = np.einsum("nij,nj->ni", np.abs(rot), ob[:, 12:])
+    np.testing.assert_allclose(ob[:, :3] - reach, gb[:, :3], atol=1e-6)
+    np.testing.assert_allclose(ob[:, :3] + reach, gb[:, 3:], atol=1e-6)
     np.testing.assert_allclose(d["robot_base_pos"], sim.data.body_xpos[sim.model.body_name2id("robot0_base")])
     # Crosses process boundaries: only plain data inside.
     assert pickle.loads(pickle.dumps(d))["goal"] == d["goal"]

@@ -519,7 +519,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         mem["carry_z"] = float(eef[2] + max(clear + 0.05 - box.bottom, 0.10))
         mem["lift_xy"] = eef[:2].copy()
         mem["lift_z0"] = float(eef[2])
-        mem["hold_dz"] = float(eef[2] - box.bottom)
+        mem["hold_d"] = float(np.linalg.norm(eef - np.asarray(priv["bodies"][obj]["pos"])))
         mem["yaw_hold"] = _yaw_of(np.asarray(priv["eef_mat"]))
 
     def lift(priv, mem):
@@ -534,9 +534,10 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         return None
 
     def check_carry(priv, mem):
-        # The object hangs from the hand as it did at the lift; one that slipped out of a
-        # short lift (which can end inside one chunk) hangs lower or lies below.
-        if float(priv["eef_pos"][2]) - _box(priv, obj).bottom > mem["hold_dz"] + 0.04:
+        # A held object keeps its distance to the hand even as it swings about the grasp;
+        # one that slipped out of a short lift (which can end inside one chunk) stays behind.
+        d = float(np.linalg.norm(np.asarray(priv["eef_pos"]) - np.asarray(priv["bodies"][obj]["pos"])))
+        if d > mem["hold_d"] + 0.04:
             return "regrasp"
         return None
 
@@ -559,9 +560,9 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         return _within_reach(priv, _eef_target_for(priv, mem, spec["bottom"])), mem["yaw_hold"]
 
     def lower_fast(priv, mem):
-        # Full speed down to 5 cm above the drop height, then the slow final lowering.
+        # Full speed down to 3 cm above the drop height, then the slow final lowering.
         t, _ = lower(priv, mem)
-        return np.array([t[0], t[1], t[2] + 0.05]), mem["yaw_hold"]
+        return np.array([t[0], t[1], t[2] + 0.03]), mem["yaw_hold"]
 
     def retreat(priv, mem):
         eef = np.asarray(priv["eef_pos"])
@@ -578,7 +579,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         Phase("lift", CLOSE, lift, tol=0.02, on_enter=enter_lift, check=check_lift),
         Phase("carry", CLOSE, carry, tol=0.015, confirm=True, check=check_carry),
         Phase("lower_fast", CLOSE, lower_fast, tol=0.015, confirm=True, stall_ok=True),
-        Phase("lower", CLOSE, lower, tol=0.008, speed=0.5, confirm=True, stall_ok=True),
+        Phase("lower", CLOSE, lower, tol=0.008, speed=0.7, confirm=True, stall_ok=True),
         Phase("release", OPEN, None, steps=10),
         Phase("retreat", OPEN, retreat, tol=0.02),
     ]
@@ -733,6 +734,13 @@ class _Episode:
                        and np.linalg.norm(t.vel) < 0.01)
             if (reached and (not ph.confirm or t.measured)) or stalled:
                 self._advance(t)
+                continue
+            # A descent resting 2 cm above its goal sits on something (a finger on a drawer
+            # wall): try another side now rather than after the 60-step timeout.
+            if (ph.name == "descend" and t.measured and t.count > 12 and np.linalg.norm(t.vel) < 0.01
+                    and err[2] < -0.02):
+                t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
+                _restart_mem(self.mem[t.skill])
                 continue
             if (ph.integrate and t.measured and t.count > 8 and np.linalg.norm(t.vel) < 0.03
                     and np.linalg.norm(err) > 0.5 * ph.tol):
