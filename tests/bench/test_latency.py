@@ -6,7 +6,15 @@ import json
 import pytest
 import torch
 
-from wamcore.bench.latency import STAGES, STAGE_TITLES, LatencyBenchSpec, build_policy, make_inputs, timed_chunk
+from wamcore.bench.latency import (
+    RECOMPUTE_STAGE,
+    STAGE_TITLES,
+    STAGES,
+    LatencyBenchSpec,
+    build_policy,
+    make_inputs,
+    timed_chunk,
+)
 from wamcore.bench.roofline import count_flops, matmul_peak
 from wamcore.cli.main import main
 
@@ -33,6 +41,19 @@ def test_fast_and_naive_actions_agree_end_to_end(tiny):
     # and the actions depend on the noise
     other = policy.predict(obs, state, noise=noise + 1.0, fast=True)
     assert (other - fast).abs().max() > 1e-3
+
+
+def test_recompute_all_reference_gives_the_same_actions(tiny):
+    _, policy, cfg = tiny
+    obs, state, noise = make_inputs(policy, 2, 1, "put the bowl on the plate", torch.device("cpu"))
+    fast = policy.predict(obs, state, noise=noise, fast=True)
+    ref = policy.integrate_recompute_all(obs, state, noise)
+    torch.testing.assert_close(ref, fast, atol=1e-5, rtol=1e-5)
+    # fewer steps is a different integration
+    assert (policy.integrate_recompute_all(obs, state, noise, steps=2) - fast).abs().max() > 1e-4
+    times, acts = timed_chunk(policy, obs, state, noise, torch.device("cpu"), recompute_all=True)
+    torch.testing.assert_close(acts[RECOMPUTE_STAGE], ref, atol=1e-6, rtol=1e-6)
+    assert times[RECOMPUTE_STAGE] > 0
 
 
 def test_counted_flops_match_the_analytic_counts(tiny):
@@ -92,6 +113,24 @@ def test_cli_bench_tiny_writes_json_and_markdown(tmp_path):
     assert js["machine"]["torch_threads"] >= 1 and "cpu_model" in js["machine"]
     assert js["versions"]["torch"] == torch.__version__.split("+")[0] or js["versions"]["torch"].startswith(torch.__version__.split("+")[0])
     assert js["bench"]["config"] == "tiny" and js["policy_config"]["backbone"]["adapter"] == "qwen35"
+
+
+def test_cli_bench_recompute_all_adds_its_stage_and_ratios(tmp_path):
+    out = tmp_path / "bench"
+    rc = main(["bench", "--config", "tiny", "--runs", "1", "--warmup", "0", "--recompute-all", "--out", str(out),
+               "--quiet", "--matmul-sizes", "64"])
+    assert rc == 0
+    js = json.loads((out / "latency-tiny-qwen35-b1.json").read_text())
+    (v,) = js["variants"]
+    assert set(v["stages"]) == set(STAGES) | {RECOMPUTE_STAGE}
+    assert v["ratios"]["recompute_all_over_flow_fast"] == pytest.approx(
+        v["stages"][RECOMPUTE_STAGE]["median_s"] / v["stages"]["flow_fast"]["median_s"])
+    steps = js["policy_config"]["expert"]["num_integration_steps"]
+    shared = sum(v["roofline"][s]["gflop"] for s in ("backbone", "mapper_decoder", "dinov3"))
+    # (gflop values are rounded in the JSON)
+    assert v["roofline"][RECOMPUTE_STAGE]["gflop"] == pytest.approx(steps * shared + v["roofline"]["flow_naive"]["gflop"],
+                                                                    rel=0.05)
+    assert STAGE_TITLES[RECOMPUTE_STAGE] in (out / "latency-tiny-qwen35-b1.md").read_text()
 
 
 def test_paper_config_names_a_missing_config_folder(tmp_path):

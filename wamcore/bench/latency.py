@@ -39,7 +39,10 @@ STAGE_TITLES = {
     "flow_naive": "flow integration (naive)",
     "e2e_fast": "end to end (fast)",
     "e2e_naive": "end to end (naive)",
+    "flow_recompute_all": "flow integration (recompute all: backbone, DINOv3, world model each step)",
 }
+#: with ``recompute_all``: the chunk of a policy with no prefix cache (its own end to end)
+RECOMPUTE_STAGE = "flow_recompute_all"
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
@@ -57,6 +60,8 @@ class LatencyBenchSpec(StrictModel):
     warmup: int = Field(default=1, ge=0)
     precisions: tuple[Literal["fp32", "bf16"], ...] = ("fp32",)
     compile: bool = False
+    #: also time integrate_recompute_all: every step re-runs backbone, DINOv3 and world model
+    recompute_all: bool = False
     device: str = "cpu"
     threads: PositiveInt | None = None
     seed: int = 0
@@ -171,9 +176,10 @@ def make_inputs(policy, batch_size: int, seed: int, instruction: str, device: to
 
 
 def timed_chunk(policy, obs, state, noise, device: torch.device, naive_first: bool = False,
-                counter=None) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
-    """Seconds per stage of one chunk and the actions of both paths. ``counter``, when
-    given, is a callable ``counter(stage)`` returning a context manager around each stage."""
+                counter=None, recompute_all: bool = False) -> tuple[dict[str, float], dict[str, torch.Tensor]]:
+    """Seconds per stage of one chunk and the actions of both paths (and, with
+    ``recompute_all``, of the no-prefix-cache reference). ``counter``, when given, is a
+    callable ``counter(stage)`` returning a context manager around each stage."""
     from wamcore.adapter import MAIN_VIEW
 
     ctx = counter or (lambda stage: nullcontext())
@@ -197,6 +203,8 @@ def timed_chunk(policy, obs, state, noise, device: torch.device, naive_first: bo
         for fast in ((False, True) if naive_first else (True, False)):
             name = "flow_fast" if fast else "flow_naive"
             actions[name] = run(name, lambda: policy.integrate(out, h_t, h_hat, state, noise, fast=fast))
+        if recompute_all:
+            actions[RECOMPUTE_STAGE] = run(RECOMPUTE_STAGE, lambda: policy.integrate_recompute_all(obs, state, noise))
     shared = times["backbone"] + times["mapper_decoder"] + times["dinov3"]
     times["e2e_fast"] = shared + times["flow_fast"]
     times["e2e_naive"] = shared + times["flow_naive"]
@@ -281,7 +289,8 @@ def run_latency(spec: LatencyBenchSpec, configs_dir: str = "/work/shared/configs
             mem = PeakMemory(device)
             mem.reset()
             warm_s = []
-            samples: dict[str, list[float]] = {s: [] for s in STAGES}
+            stage_names = STAGES + ((RECOMPUTE_STAGE,) if spec.recompute_all else ())
+            samples: dict[str, list[float]] = {s: [] for s in stage_names}
             diffs = []
             total = spec.warmup + spec.runs + (1 if not counted and spec.warmup == 0 else 0)
             bar = tqdm(range(total), desc=f"{spec.config}-{spec.backbone} {name}", disable=not progress)
@@ -289,14 +298,14 @@ def run_latency(spec: LatencyBenchSpec, configs_dir: str = "/work/shared/configs
                 count_now = not counted
                 with autocast:
                     t, acts = timed_chunk(policy, obs, state, noise, device, naive_first=bool(i % 2),
-                                          counter=counter if count_now else None)
+                                          counter=counter if count_now else None, recompute_all=spec.recompute_all)
                 seq_len = int(t.pop("sequence_length"))
                 if count_now or i < total - spec.runs:
                     warm_s.append(t["e2e_fast"])
                     continue
-                for s in STAGES:
+                for s in stage_names:
                     samples[s].append(t[s])
-                diffs.append(float((acts["flow_fast"] - acts["flow_naive"]).abs().max()))
+                diffs.append(max(float((acts["flow_fast"] - acts[k]).abs().max()) for k in acts if k != "flow_fast"))
             memory = mem.read()
             # analytic counts where wamcore.action.flops has them, counted ops elsewhere
             stage_flops = {s: analytic.get(s, counted.get(s, 0)) for s in ("backbone", "mapper_decoder", "dinov3",
@@ -304,21 +313,27 @@ def run_latency(spec: LatencyBenchSpec, configs_dir: str = "/work/shared/configs
             shared = stage_flops["backbone"] + stage_flops["mapper_decoder"] + stage_flops["dinov3"]
             stage_flops["e2e_fast"] = shared + stage_flops["flow_fast"]
             stage_flops["e2e_naive"] = shared + stage_flops["flow_naive"]
+            # every integration step runs the shared stages and the naive expert step
+            stage_flops[RECOMPUTE_STAGE] = ex.num_integration_steps * shared + stage_flops["flow_naive"]
             if restore is not None:
                 restore()
-            stages = {s: _summary(samples[s]) for s in STAGES}
+            stages = {s: _summary(samples[s]) for s in stage_names}
             peak = peaks[precision]["peak_gflops"]
-            roof = {s: fraction_of_peak(stage_flops[s], stages[s]["median_s"], peak) for s in STAGES}
+            roof = {s: fraction_of_peak(stage_flops[s], stages[s]["median_s"], peak) for s in stage_names}
+            ratios = {
+                "flow_naive_over_fast": stages["flow_naive"]["median_s"] / stages["flow_fast"]["median_s"],
+                "e2e_naive_over_fast": stages["e2e_naive"]["median_s"] / stages["e2e_fast"]["median_s"],
+            }
+            if spec.recompute_all:
+                ratios["recompute_all_over_flow_fast"] = stages[RECOMPUTE_STAGE]["median_s"] / stages["flow_fast"]["median_s"]
+                ratios["recompute_all_over_e2e_fast"] = stages[RECOMPUTE_STAGE]["median_s"] / stages["e2e_fast"]["median_s"]
             variants.append({
                 "name": name,
                 "precision": precision,
                 "compile": compiled,
                 "warmup_e2e_s": warm_s,
                 "stages": stages,
-                "ratios": {
-                    "flow_naive_over_fast": stages["flow_naive"]["median_s"] / stages["flow_fast"]["median_s"],
-                    "e2e_naive_over_fast": stages["e2e_naive"]["median_s"] / stages["e2e_fast"]["median_s"],
-                },
+                "ratios": ratios,
                 "max_abs_diff_fast_naive": max(diffs),
                 "memory": memory,
                 "roofline": roof,
@@ -375,7 +390,7 @@ def render_markdown(result: dict) -> str:
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     for v in result["variants"]:
-        for s in STAGES:
+        for s in [s for s in (*STAGES, RECOMPUTE_STAGE) if s in v["stages"]]:
             st, r = v["stages"][s], v["roofline"][s]
             frac = r["fraction_of_peak"]
             lines.append(
@@ -393,6 +408,12 @@ def render_markdown(result: dict) -> str:
         if "cuda_max_allocated_gib" in mem:
             row += f" {mem['cuda_max_allocated_gib']:.2f} |"
         lines.append(row)
+    recompute = [v for v in result["variants"] if "recompute_all_over_flow_fast" in v["ratios"]]
+    if recompute:
+        lines.append("")
+        lines += [f"{v['name']}: the recompute-all chunk takes {v['ratios']['recompute_all_over_flow_fast']:.2f}x the "
+                  f"fast flow stage and {v['ratios']['recompute_all_over_e2e_fast']:.2f}x the fast end to end."
+                  for v in recompute]
     lines += ["", "Matmul peak (best square matmul): "
               + ", ".join(f"{p}: {v['peak_gflops']:.0f} GFLOP/s" for p, v in result["matmul_peak"].items()) + "."]
     return "\n".join(lines) + "\n"

@@ -22,6 +22,9 @@ def register(sub) -> None:
     p.add_argument("--bf16", action="store_true", help="also measure bf16 (weights cast, autocast) after fp32")
     p.add_argument("--bf16-only", action="store_true", help="measure bf16 only")
     p.add_argument("--compile", action="store_true", help="also measure with torch.compile (expert, decoder)")
+    p.add_argument("--recompute-all", action="store_true",
+                   help="also time a chunk that re-runs backbone, DINOv3 and world model at every flow step "
+                        "(a policy with no prefix cache)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
     p.add_argument("--seed", type=int, default=0)
@@ -46,7 +49,7 @@ def run(args) -> int:
         spec = LatencyBenchSpec(
             config=args.config, backbone=args.backbone, model=args.model, vision_model=args.vision_model,
             batch_size=args.batch_size, runs=args.runs, warmup=args.warmup, precisions=precisions,
-            compile=args.compile, device=args.device, threads=args.threads, seed=args.seed,
+            compile=args.compile, recompute_all=args.recompute_all, device=args.device, threads=args.threads, seed=args.seed,
             matmul_sizes=sizes,
         )
     except ValidationError as exc:

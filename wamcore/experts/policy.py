@@ -249,6 +249,11 @@ def _obb_distance(obbs: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.maximum(np.abs(local) - obbs[None, :, 12:], 0.0), axis=-1)
 
 
+def _base_xy(priv: dict[str, Any]) -> np.ndarray:
+    """The robot base in the table plane (LIBERO's default mount when the state lacks it)."""
+    return np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+
+
 def _obstacle_boxes(priv: dict[str, Any], exclude: str) -> np.ndarray:
     """Oriented boxes of every other body's collision geoms, less those around ``exclude``'s
     centre (a container's own box says nothing about where its walls are)."""
@@ -285,7 +290,7 @@ def _finger_cost(boxes: np.ndarray, p: np.ndarray, z: float, u: np.ndarray, inne
 
 
 def _reach_cost(priv: dict[str, Any], p: np.ndarray, limit: float = MAX_REACH) -> float:
-    base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+    base = _base_xy(priv)
     r = float(np.linalg.norm(p - base))
     return 20.0 * (max(r - limit, 0.0) + max(MIN_REACH - r, 0.0))
 
@@ -301,7 +306,7 @@ def _within_reach(priv: dict[str, Any], target: np.ndarray, margin: float = 0.01
     """``target`` pulled towards the robot base (by at most ``max_pull``: LIBERO's On needs the
     centres within 3 cm) so that its horizontal reach is at most MAX_REACH - margin: a
     stretched arm commanded further out hits a joint limit and freezes."""
-    base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+    base = _base_xy(priv)
     d = target[:2] - base
     r = float(np.linalg.norm(d))
     limit = MAX_REACH - margin
@@ -394,7 +399,7 @@ def _rim_grasp(priv: dict[str, Any], obj: str, ang: float) -> tuple[np.ndarray, 
     because a stretched arm overshoots and locks up."""
     rim = _rim_point(priv, obj, ang)
     p = rim[:2].copy()
-    base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+    base = _base_xy(priv)
     r = float(np.linalg.norm(p - base))
     pull = min(max(r - _soft_reach(float(rim[2])), 0.0), 0.025)
     if pull > 0:
@@ -416,7 +421,7 @@ def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[
         xy = np.asarray(priv["bodies"][target]["pos"])[:2].copy()
         # A target at the edge of the workspace (plate far right): place off-centre towards
         # the robot, still well inside the target's footprint.
-        base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
+        base = _base_xy(priv)
         r = float(np.linalg.norm(xy - base))
         # (On needs the centres within 3 cm, so at most 1 cm)
         shift = min(max(r - (MAX_REACH - 0.03), 0.0), 0.01, 0.35 * float(min(tb.half[:2])))
@@ -573,12 +578,12 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
     return [
         Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
         Phase("approach", OPEN, above, tol=0.012, z_tol=0.03, confirm=True, integrate=True),
-        Phase("descend", OPEN, descend, tol=0.01, speed=0.6, confirm=True, check=check_descend,
+        Phase("descend", OPEN, descend, tol=0.015, z_tol=0.01, speed=0.6, confirm=True, check=check_descend,
               integrate=True),
         Phase("grasp", CLOSE, None, steps=14),
         Phase("lift", CLOSE, lift, tol=0.02, on_enter=enter_lift, check=check_lift),
-        Phase("carry", CLOSE, carry, tol=0.015, confirm=True, check=check_carry),
-        Phase("lower_fast", CLOSE, lower_fast, tol=0.015, confirm=True, stall_ok=True),
+        Phase("carry", CLOSE, carry, tol=0.015, confirm=True, check=check_carry, stall_ok=True),
+        Phase("lower_fast", CLOSE, lower_fast, tol=0.015, stall_ok=True),
         Phase("lower", CLOSE, lower, tol=0.008, speed=0.7, confirm=True, stall_ok=True),
         Phase("release", OPEN, None, steps=10),
         Phase("retreat", OPEN, retreat, tol=0.02),
@@ -735,10 +740,11 @@ class _Episode:
             if (reached and (not ph.confirm or t.measured)) or stalled:
                 self._advance(t)
                 continue
-            # A descent resting 2 cm above its goal sits on something (a finger on a drawer
-            # wall): try another side now rather than after the 60-step timeout.
+            # A descent resting 2.5 cm above its goal right over it sits on something (a finger
+            # on a drawer wall): try another side now rather than after the 60-step timeout.
+            # (Far out the arm also crawls, but off to the side of its goal.)
             if (ph.name == "descend" and t.measured and t.count > 12 and np.linalg.norm(t.vel) < 0.01
-                    and err[2] < -0.02):
+                    and err[2] < -0.025 and np.linalg.norm(err[:2]) < 0.015):
                 t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
                 _restart_mem(self.mem[t.skill])
                 continue
@@ -748,9 +754,10 @@ class _Episode:
             t.measured = False
             t.count += 1
             # Proportional velocity command: full speed beyond ~5 cm, slowing near the goal;
-            # near the reach limit the stretched arm carries more momentum, so brake earlier.
-            base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.9])))[:2]
-            far = float(np.linalg.norm(goal_pos[:2] - base)) > FAR_REACH
+            # near the reach limit the stretched arm carries more momentum, so long moves
+            # brake from 10 cm out (the last 3 cm at the normal gain).
+            base = _base_xy(priv)
+            far = float(np.linalg.norm(goal_pos[:2] - base)) > FAR_REACH and float(np.linalg.norm(err)) > 0.03
             vel = np.clip((err + t.integ) * (10.0 if far else 20.0), -ph.speed, ph.speed)
             n = np.linalg.norm(vel)
             if n > ph.speed:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from wamcore.action import flow
 from wamcore.action.dit import FlowDiTExpert
 from wamcore.adapter import MAIN_VIEW, BackboneAdapter, BackboneOutput, CanonicalBatch
 from wamcore.plugins import build_adapter
@@ -125,6 +126,22 @@ class WorldActionPolicy(nn.Module):
         visual = torch.cat([h_t, h_hat], dim=1)
         return self.expert.sample(out.flow_states.float(), visual, self._state(state), noise=noise,
                                   generator=generator, fast=fast)
+
+    @torch.no_grad()
+    def integrate_recompute_all(self, obs: CanonicalBatch, state: torch.Tensor | None,
+                                noise: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        """Reference for benchmarks: Euler integration where every step re-runs the backbone,
+        DINOv3, the mapper, the world decoder and the expert's conditioning, as a policy
+        with no prefix cache would. Same actions as ``trace`` (within float tolerance)."""
+        spec = self.expert.spec
+        grid = flow.time_grid(steps or spec.num_integration_steps, spec.noise_at, device=noise.device)
+
+        def velocity(x, t, k):
+            out = self.backbone_pass(obs)
+            _, h_t, h_hat = self.subgoal(out, obs.images[MAIN_VIEW])
+            return self.expert(x, t, out.flow_states.float(), torch.cat([h_t, h_hat], dim=1), self._state(state))
+
+        return flow.euler_integrate(velocity, noise.float(), grid)
 
     @torch.no_grad()
     def trace(self, obs: CanonicalBatch, state: torch.Tensor | None, noise: torch.Tensor | None = None,
