@@ -1,6 +1,6 @@
 """Per-task tables of the scripted expert's `wamcore eval` runs; writes README.md and JSON.
 
-    python benchmarks/expert_report.py --results results/expert
+    python benchmarks/expert_report.py --results results/expert --commit 91a1a30
 
 Reads ``<results>/<suite>/results*.jsonl`` (the harness's per-episode records, shards
 merged) for every suite folder there and writes ``<results>/README.md`` and
@@ -50,7 +50,29 @@ def _unsupported(suite: str) -> dict[int, str]:
     return out
 
 
-def report(results: Path) -> tuple[str, dict]:
+def _refusal(suite: str, task: int) -> str:
+    """What ``plan_task`` says of the task's start state (it also refuses, for example, an
+    ``In`` target inside an articulated fixture); empty when it plans it."""
+    from wamcore.experts.policy import UnsupportedTask, plan_task
+    from wamcore.experts.privileged import extract
+    from wamcore.experts.rollout import SETTLE_STEPS, make_env
+
+    env, _, init = make_env(suite, task)
+    try:
+        env.reset()
+        env.set_init_state(init[0])
+        for _ in range(SETTLE_STEPS):
+            env.step([0, 0, 0, 0, 0, 0, -1])
+        priv = extract(env)
+        plan_task(priv["goal"], priv)
+        return ""
+    except UnsupportedTask as exc:
+        return str(exc)
+    finally:
+        env.close()
+
+
+def report(results: Path, commit: str | None = None) -> tuple[str, dict]:
     lines = ["# Scripted expert: LIBERO success through `wamcore eval`", "",
              "Produced by `wamcore eval --policy expert --spec results/expert/spec_<suite>.json "
              "--out results/expert/<suite> --workers 2 [--shard K/N]`, then "
@@ -58,7 +80,7 @@ def report(results: Path) -> tuple[str, dict]:
              "8 actions per chunk, `render_cameras: false`, `hard_reset: false`. Each suite folder holds "
              "`eval_spec.json`, `policy.json`, the per-episode `results*.jsonl` and the harness's "
              "`summary.json` / `summary.md`. Failed trials are init-state indices; steps are control steps "
-             "(20 Hz) until the goal held.", ""]
+             "(20 Hz) until the goal held." + (f" Expert code: commit `{commit}`." if commit else ""), ""]
     table: dict = {}
     for suite in SUITES:
         folder = results / suite
@@ -86,7 +108,14 @@ def report(results: Path) -> tuple[str, dict]:
             s = [r for r in rs if r["success"]]
             failed = [int(r["init_state"]) for r in rs if not r["success"]]
             mean = f"{sum(int(r['steps']) for r in s) / len(s):.0f}" if s else "-"
-            note = f"unsupported: {notes[t]}" if notes.get(t) else ("supported, failed" if not s else "")
+            if notes.get(t):
+                note = f"unsupported: {notes[t]}"
+            elif not s:
+                why = _refusal(suite, t)
+                note = f"unsupported: {why}" if why else "supported, failed"
+                notes[t] = why
+            else:
+                note = ""
             name = str(rs[0].get("task_name", "")).replace("_", " ")
             lines.append(f"| {t} | {name} | {len(s)} | {len(rs)} | {100 * len(s) / len(rs):.0f}% | "
                          f"{', '.join(map(str, failed)) or '-'} | {mean} | {note} |")
@@ -99,12 +128,13 @@ def report(results: Path) -> tuple[str, dict]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--results", default="results/expert", help="folder with one sub-folder per suite")
+    p.add_argument("--commit", help="the commit whose expert produced the runs (written into README.md)")
     args = p.parse_args(argv)
     results = Path(args.results)
     if not results.is_dir():
         print(f"--results: {results} is not a folder", file=sys.stderr)
         return 2
-    text, table = report(results)
+    text, table = report(results, args.commit)
     if not table:
         print(f"--results: no <suite>/results*.jsonl under {results}", file=sys.stderr)
         return 2
