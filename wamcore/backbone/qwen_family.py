@@ -366,16 +366,11 @@ class QwenFamilyAdapter(BackboneAdapter):
         import json
         from pathlib import Path
 
-        from transformers import AutoConfig, AutoModel
+        from transformers import AutoModel
         from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
         common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
-        config = AutoConfig.from_pretrained(spec.model, **common)
-        if config.model_type != self.model_type:
-            raise SpecError(
-                f"backbone.model={spec.model!r} is a {config.model_type!r} model; the {self.name!r} adapter "
-                f"expects model_type {self.model_type!r}"
-            )
+        config = self._checked_config(spec, common)
         self.tokenizer = tiny_tokenizer()
         if len(self.tokenizer) > config.text_config.vocab_size:
             raise SpecError(f"{spec.model}: vocab_size {config.text_config.vocab_size} is smaller than the "
@@ -401,17 +396,24 @@ class QwenFamilyAdapter(BackboneAdapter):
             self.image_processor = build_image_processor(vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size)
         return model
 
-    def _load_pretrained(self, spec: BackboneSpec, dtype: torch.dtype):
-        from transformers import AutoConfig, AutoTokenizer
-        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+    def _checked_config(self, spec: BackboneSpec, common: dict):
+        """The config of ``spec.model``; an error naming the field when it is another model type."""
+        from transformers import AutoConfig
 
-        common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
         config = AutoConfig.from_pretrained(spec.model, **common)
         if config.model_type != self.model_type:
             raise SpecError(
                 f"backbone.model={spec.model!r} is a {config.model_type!r} model; the {self.name!r} adapter "
                 f"expects model_type {self.model_type!r}"
             )
+        return config
+
+    def _load_pretrained(self, spec: BackboneSpec, dtype: torch.dtype):
+        from transformers import AutoTokenizer
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+        common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
+        config = self._checked_config(spec, common)
         model = self.model_cls().from_pretrained(
             spec.model, config=config, dtype=dtype, attn_implementation=spec.attn_implementation, **common
         )

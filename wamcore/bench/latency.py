@@ -305,6 +305,7 @@ def run_latency(spec: LatencyBenchSpec, configs_dir: str = "/work/shared/configs
                     continue
                 for s in stage_names:
                     samples[s].append(t[s])
+                # naive and, when run, recompute-all against fast (the JSON key predates the latter)
                 diffs.append(max(float((acts["flow_fast"] - acts[k]).abs().max()) for k in acts if k != "flow_fast"))
             memory = mem.read()
             # analytic counts where wamcore.action.flops has them, counted ops elsewhere
@@ -398,7 +399,7 @@ def render_markdown(result: dict) -> str:
                 f"{st['p10_s'] * 1e3:.1f}-{st['p90_s'] * 1e3:.1f} | {r['gflop']:.2f} | {r['achieved_gflops']:.1f} | "
                 f"{'' if frac is None else f'{100 * frac:.1f}'} |"
             )
-    lines += ["", "| variant | flow naive/fast | end-to-end naive/fast | max abs diff fast-naive | peak RSS GiB |"
+    lines += ["", "| variant | flow naive/fast | end-to-end naive/fast | max abs diff of the other paths from fast | peak RSS GiB |"
               + (" CUDA max alloc GiB |" if result["machine"]["device"].startswith("cuda") else ""),
               "|---|---:|---:|---:|---:|" + ("---:|" if result["machine"]["device"].startswith("cuda") else "")]
     for v in result["variants"]:
