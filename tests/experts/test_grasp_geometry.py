@@ -6,8 +6,18 @@ import numpy as np
 import pytest
 
 from wamcore.experts.policy import (
+    FAR_REACH,
     MAX_REACH,
     REACH_SOFT,
+    SETTLE_WAIT_STEPS,
+    UnsupportedTask,
+    _Episode,
+    _brakes,
+    _knob_goal,
+    _knob_grasp,
+    _wrap,
+    plan_task,
+    turn_knob,
     _as_obbs,
     _base_center,
     _expmap,
@@ -18,6 +28,7 @@ from wamcore.experts.policy import (
     _path_top,
     _restart_mem,
     _rim_point,
+    _settled,
     _soft_reach,
     _within_reach,
 )
@@ -135,3 +146,101 @@ def test_targets_beyond_reach_are_pulled_in_a_little():
     just = np.array([base[0] + MAX_REACH, 0.0, 1.0])
     assert np.linalg.norm(_within_reach(priv, just)[:2] - base) == pytest.approx(MAX_REACH - 0.01)
     assert _soft_reach(1.2) < _soft_reach(1.0) == REACH_SOFT
+
+
+def _place_scene(bowl_vel=(0.0, 0.0, 0.0)):
+    bowl = _bowl([-0.1, 0.1, 0.9])
+    bowl["lin_vel"], bowl["ang_vel"] = np.asarray(bowl_vel, float), np.zeros(3)
+    plate = _bowl([0.0, -0.15, 0.9], radius=0.1, height=0.02)
+    priv = _priv({"bowl": bowl, "plate": plate})
+    priv["sites"], priv["goal"] = {}, [["on", "bowl", "plate"]]
+    return priv
+
+
+def test_planning_waits_until_objects_come_to_rest():
+    ep = _Episode(horizon=8)
+    out = ep.plan(_place_scene(bowl_vel=(0.0, 0.1, -0.05)), step=0)  # still tipping
+    assert ep.skills is None and ep.status == "running"
+    assert np.all(out[:, :6] == 0) and np.all(out[:, 6] == -1.0)  # holds still, gripper open
+    # at rest: plans and moves towards the bowl
+    out = ep.plan(_place_scene(), step=8)
+    assert ep.skills is not None and np.abs(out[:, :3]).max() > 0.1
+    # a fixture in motion (a drawer swinging) does not hold planning up
+    scene = _place_scene()
+    scene["bodies"]["plate"].update(is_fixture=True, lin_vel=np.array([0.5, 0.0, 0.0]), ang_vel=np.zeros(3))
+    assert _settled(scene)
+    # and an object that never settles is planned on after SETTLE_WAIT_STEPS
+    ep = _Episode(horizon=8)
+    ep.plan(_place_scene(bowl_vel=(0.0, 0.0, 0.2)), step=SETTLE_WAIT_STEPS - 8)
+    assert ep.skills is None
+    ep.plan(_place_scene(bowl_vel=(0.0, 0.0, 0.2)), step=SETTLE_WAIT_STEPS)
+    assert ep.skills is not None
+
+
+def test_far_moves_brake_only_while_fast():
+    priv = _priv({})
+    far_goal = np.array([-0.66 + FAR_REACH + 0.05, 0.0, 1.0])
+    near_goal = np.array([-0.66 + FAR_REACH - 0.1, 0.0, 1.0])
+    err, fast, slow = np.array([0.06, 0.0, 0.0]), np.array([0.3, 0.0, 0.0]), np.array([0.05, 0.0, 0.0])
+    assert _brakes(priv, far_goal, err, fast)
+    assert not _brakes(priv, far_goal, err, slow)  # a crawl at the reach limit keeps the full gain
+    assert not _brakes(priv, near_goal, err, fast)
+    assert not _brakes(priv, far_goal, np.array([0.02, 0.0, 0.0]), fast)  # last 3 cm
+
+
+def _knob(qpos=0.0, yaw=0.3):
+    # a vertical hinge at (0.1, 0.2, 0.9) carrying a 7 x 2.4 cm handle turned by ``yaw``
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    base = np.concatenate([[0.1, 0.2, 0.905], np.eye(3).ravel(), [0.045, 0.045, 0.005]])
+    handle = np.concatenate([[0.1, 0.2, 0.93], rot.ravel(), [0.035, 0.012, 0.025]])
+    joint = {"name": "knob", "type": "hinge", "qpos": qpos, "range": np.array([-0.005, 2.1]),
+             "anchor": np.array([0.1, 0.2, 0.9]), "axis": np.array([0.0, 0.0, 1.0]),
+             "part_obbs": np.stack([base, handle])}
+    body = _bowl([0.1, 0.2, 0.9], radius=0.1, height=0.05)
+    body.update(is_fixture=True, joints=[joint])
+    return body
+
+
+def test_knob_grasp_closes_across_the_handle_at_the_axis():
+    xy, yaw, z = _knob_grasp(_knob(yaw=0.3)["joints"][0])
+    np.testing.assert_allclose(xy, [0.1, 0.2])
+    assert abs(_wrap(2 * (yaw - (0.3 + math.pi / 2)))) < 1e-6  # the handle's narrow axis, mod pi
+    assert z == pytest.approx(0.93 + 0.025 - 0.015)
+
+
+def test_knob_goal_and_plan():
+    priv = _priv({"flat_stove_1": _knob()})
+    priv["sites"] = {}
+    priv["articulation"] = {"flat_stove_1": {"turnon_ranges": [0.5, 2.1], "turnoff_ranges": [-0.005, 0.0]}}
+    goal, lo, hi = _knob_goal(priv, ["turnon", "flat_stove_1"])
+    assert lo == 0.5 and hi == 2.1 and lo < goal <= hi
+    goal, lo, hi = _knob_goal(priv, ["turnoff", "flat_stove_1"])
+    assert goal == pytest.approx(-0.005)  # clipped to the joint's lower limit
+    skills = plan_task([["turnon", "flat_stove_1"]], priv)
+    assert [n for n, _ in skills] == ["turnon(flat_stove_1)"]
+    assert [p.name for p in skills[0][1]] == ["rise", "approach", "descend", "grasp", "twist", "release", "retreat"]
+    # a fixture without a hinge, or without the predicate's range, is refused by name
+    del priv["articulation"]["flat_stove_1"]
+    with pytest.raises(UnsupportedTask, match="turnon_ranges"):
+        plan_task([["turnon", "flat_stove_1"]], priv)
+    priv["bodies"]["flat_stove_1"]["joints"] = []
+    with pytest.raises(UnsupportedTask, match="one hinge"):
+        plan_task([["turnon", "flat_stove_1"]], priv)
+
+
+def test_knob_twist_turns_the_hand_by_the_missing_angle():
+    priv = _priv({"flat_stove_1": _knob(qpos=0.2)})
+    priv["sites"] = {}
+    phases = turn_knob("flat_stove_1", 1.1, 0.5, 2.1)
+    mem = {}
+    phases[0].on_enter(priv, mem)
+    twist = [p for p in phases if p.name == "twist"][0]
+    twist.on_enter(priv, mem)
+    pos, yaw = twist.target(priv, mem)
+    assert yaw - mem["grasp"]["yaw"] == pytest.approx(0.9)  # 1.1 - 0.2, counter-clockwise for a +z axis
+    np.testing.assert_allclose(pos[:2], [0.1, 0.2])
+    release = [p for p in phases if p.name == "release"][0]
+    assert release.check(priv, mem) == "regrasp"  # still at 0.2 rad: off
+    priv["bodies"]["flat_stove_1"]["joints"][0]["qpos"] = 0.7
+    assert release.check(priv, mem) is None

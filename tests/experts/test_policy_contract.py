@@ -43,8 +43,14 @@ def test_unsupported_goal_reports_status(object_env):
     pol.reset(["ep0"])
     out = pol.predict(_obs([priv], [0]))
     st = pol.status("ep0")
-    assert st["status"] == "unsupported" and "turnon" in st["reason"]
+    # this scene has no stove: the refusal names the goal and why
+    assert st["status"] == "unsupported" and "turnon flat_stove_1" in st["reason"] and "no such body" in st["reason"]
     assert np.all(out[..., :6] == 0)
+    priv["goal"] = [["open", "basket_1"]]
+    pol.reset(["ep1"])
+    pol.predict(ObservationBatch(instructions=["x"], images={}, state=np.zeros((1, 8), np.float32),
+                                 episode_ids=["ep1"], steps=np.asarray([0]), privileged=[priv]))
+    assert "no scripted skill" in pol.status("ep1")["reason"]
 
 
 def test_missing_privileged_is_a_clear_error():

@@ -52,3 +52,22 @@ def test_extract_accepts_inner_env_and_rejects_other(object_env):
 
     with pytest.raises(TypeError, match="LIBERO env"):
         extract(object())
+
+
+def test_extract_body_velocities(object_env):
+    env, _, init = object_env
+    env.reset()
+    env.set_init_state(init[0])
+    d = extract(env)
+    soup = d["bodies"]["alphabet_soup_1"]
+    assert soup["lin_vel"].shape == (3,) and soup["ang_vel"].shape == (3,)
+    # Give the soup's free joint a known world-frame linear velocity: the snapshot reports it.
+    sim = env.env.sim
+    bid = env.env.obj_body_id["alphabet_soup_1"]
+    dof = int(sim.model.jnt_dofadr[sim.model.body_jntadr[bid]])
+    sim.data.qvel[dof:dof + 6] = [0.1, -0.2, 0.3, 0.0, 0.0, 0.0]
+    sim.forward()
+    moving = extract(env)["bodies"]["alphabet_soup_1"]
+    np.testing.assert_allclose(moving["lin_vel"], [0.1, -0.2, 0.3], atol=1e-6)
+    np.testing.assert_allclose(moving["ang_vel"], 0.0, atol=1e-9)
+    env.set_init_state(init[0])

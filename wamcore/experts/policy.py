@@ -52,7 +52,7 @@ def _predict_step(pos: np.ndarray, vel: np.ndarray, a_pos: np.ndarray) -> tuple[
 OPEN, CLOSE = -1.0, 1.0
 
 # Goal predicates this expert plans for. Anything else makes the episode "unsupported".
-SUPPORTED_PREDICATES = ("on", "in")
+SUPPORTED_PREDICATES = ("on", "in", "turnon", "turnoff")
 
 # Status strings returned by ScriptedExpert.status().
 RUNNING, DONE, UNSUPPORTED, FAILED = "running", "done", "unsupported", "failed"
@@ -226,6 +226,9 @@ _FINGER_Z = (-0.012, 0.01, 0.035, 0.06)
 MAX_REACH = 0.76
 FAR_REACH = 0.70  # beyond this, moves brake from further out
 REACH_SOFT = 0.73  # beyond this, far moves overshoot and a rim grasp point is pulled in
+BRAKE_MIN_SPEED = 0.1  # m/s: slower than this, far moves do not brake
+EMPTY_GRIP = 0.0015  # m: finger opening below which the gripper holds nothing
+APPROACH_SHORT = 0.025  # m: far approaches stop this much short (see _short_of_reach)
 MIN_REACH = 0.33  # closer in, the wrist cannot point down at table height
 
 
@@ -314,6 +317,28 @@ def _within_reach(priv: dict[str, Any], target: np.ndarray, margin: float = 0.01
         return target
     out = target.copy()
     out[:2] = base + d * (max(limit, r - max_pull) / r)
+    return out
+
+
+def _brakes(priv: dict[str, Any], goal: np.ndarray, err: np.ndarray, vel: np.ndarray) -> bool:
+    """Whether a move commands at half gain. Near the reach limit the stretched arm carries
+    more momentum, so a fast move there brakes from 10 cm out; the last 3 cm and a slow
+    crawl keep the normal gain (a halved command barely moves the stretched arm)."""
+    return (float(np.linalg.norm(np.asarray(goal)[:2] - _base_xy(priv))) > FAR_REACH
+            and float(np.linalg.norm(err)) > 0.03 and float(np.linalg.norm(vel)) > BRAKE_MIN_SPEED)
+
+
+def _short_of_reach(priv: dict[str, Any], p: np.ndarray, short: float = APPROACH_SHORT) -> np.ndarray:
+    """A point above a far grasp, moved ``short`` towards the robot: an overshoot there
+    stretches the arm into its singular pose (elbow straight), where it stops answering
+    commands; the descent then goes out and down, which unbends the arm."""
+    base = _base_xy(priv)
+    d = p[:2] - base
+    r = float(np.linalg.norm(d))
+    if r <= FAR_REACH:
+        return p
+    out = p.copy()
+    out[:2] = base + d * (max(FAR_REACH, r - short) / r)
     return out
 
 
@@ -498,7 +523,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
             z = max(_box(priv, obj).top + 0.08, gz + 0.1)
         else:  # rim: a short descent keeps high reaches (bowl on a cabinet) on track
             z = gz + 0.07
-        return np.array([xy[0], xy[1], z]), g["yaw"]
+        return _short_of_reach(priv, np.array([xy[0], xy[1], z])), g["yaw"]
 
     def rise(priv, mem):
         # Lift straight up first when low, so the move does not sweep the scene.
@@ -531,10 +556,16 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
         return np.array([mem["lift_xy"][0], mem["lift_xy"][1], mem["carry_z"]]), mem["yaw_hold"]
 
     def check_lift(priv, mem):
-        # Once the gripper has risen, the object must have come up with it.
+        # Fingers closed on nothing: try again at once.
+        if float(np.max(np.abs(priv["gripper_qpos"]))) < EMPTY_GRIP:
+            return "regrasp"
+        # Once the gripper has risen, the object must have come up with it: it keeps its
+        # distance to the hand (a bowl held by the rim swings to ~40 degrees as it leaves the
+        # table, so its lowest point says little).
         if float(priv["eef_pos"][2]) < mem["lift_z0"] + 0.05:
             return None
-        if _box(priv, obj).bottom < mem["obj_z0"] + 0.025:
+        d = float(np.linalg.norm(np.asarray(priv["eef_pos"]) - np.asarray(priv["bodies"][obj]["pos"])))
+        if d > mem["hold_d"] + 0.03:
             return "regrasp"
         return None
 
@@ -577,7 +608,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
 
     return [
         Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
-        Phase("approach", OPEN, above, tol=0.012, z_tol=0.03, confirm=True, integrate=True),
+        Phase("approach", OPEN, above, tol=0.02, z_tol=0.03, confirm=True, integrate=True),
         Phase("descend", OPEN, descend, tol=0.015, z_tol=0.01, speed=0.6, confirm=True, check=check_descend,
               integrate=True),
         Phase("grasp", CLOSE, None, steps=14),
@@ -597,6 +628,12 @@ def plan_task(goal: list[list[str]], priv: dict[str, Any]) -> list[tuple[str, li
         pred = g[0].lower()
         if pred not in SUPPORTED_PREDICATES:
             raise UnsupportedTask(f"goal predicate ({' '.join(g)}) has no scripted skill")
+        if pred in ("turnon", "turnoff"):
+            try:
+                skills.append((f"{pred}({g[1]})", turn_knob(g[1], *_knob_goal(priv, g), on=pred == "turnon")))
+            except UnsupportedTask as exc:
+                raise UnsupportedTask(f"({' '.join(g)}): {exc}") from None
+            continue
         obj, target = g[1], g[2]
         if obj not in priv["bodies"] or priv["bodies"][obj]["is_fixture"]:
             raise UnsupportedTask(f"({' '.join(g)}): {obj!r} is not a movable object")
@@ -606,7 +643,124 @@ def plan_task(goal: list[list[str]], priv: dict[str, Any]) -> list[tuple[str, li
     return skills
 
 
+def _knob_joint(priv: dict[str, Any], fixture: str) -> dict[str, Any]:
+    body = priv["bodies"].get(fixture)
+    hinges = [j for j in (body or {}).get("joints", []) if j["type"] == "hinge"]
+    if body is None or len(hinges) != 1:
+        raise UnsupportedTask(f"{fixture!r}: expected a fixture with one hinge (a knob), found "
+                              f"{'no such body' if body is None else len(hinges)}")
+    return hinges[0]
+
+
+def _knob_goal(priv: dict[str, Any], g: list[str]) -> tuple[float, float, float]:
+    """Joint angle to turn to, well inside the predicate's range (LIBERO's flat stove is on
+    from 0.5 rad, off below 0: the knob lags the hand by ~0.3 rad), and the range."""
+    fixture = g[1]
+    joint = _knob_joint(priv, fixture)
+    key = "turnon_ranges" if g[0].lower() == "turnon" else "turnoff_ranges"
+    rng = priv.get("articulation", {}).get(fixture, {}).get(key)
+    if not rng:
+        raise UnsupportedTask(f"{fixture!r} has no {key}")
+    lo, hi = float(min(rng)), float(max(rng))
+    jlo, jhi = float(joint["range"][0]), float(joint["range"][1])
+    if g[0].lower() == "turnon":
+        return float(np.clip(lo + 0.6, max(lo, jlo), min(hi, jhi))), lo, hi
+    return float(np.clip(lo - 0.3, jlo, jhi)), lo, hi
+
+
+def _knob_grasp(joint: dict[str, Any]) -> tuple[np.ndarray, float, float]:
+    """Grasp of a knob's handle: the axis point (so a twist of the hand turns the knob in
+    place), the yaw closing across the handle's narrow side, and the height 1.5 cm below its top."""
+    obbs = _as_obbs(joint["part_obbs"])
+    rot = obbs[:, 3:12].reshape(-1, 3, 3)
+    world_half = np.einsum("nij,nj->ni", np.abs(rot), obbs[:, 12:])
+    tops = obbs[:, 2] + world_half[:, 2]
+    handle = int(np.argmax(tops))
+    # the handle's horizontal axes; the fingers close along the shorter one
+    axes = []
+    for i in range(3):
+        ax = rot[handle][:, i]
+        if abs(ax[2]) < 0.7:
+            axes.append((float(obbs[handle, 12 + i]), math.atan2(ax[1], ax[0])))
+    yaw = min(axes)[1] if axes else 0.0
+    return np.asarray(joint["anchor"])[:2].copy(), yaw, float(tops[handle]) - 0.015
+
+
+def turn_knob(fixture: str, goal_qpos: float, lo: float, hi: float, on: bool = True) -> list[Phase]:
+    """Approach above the knob, grasp its handle, twist the hand about the knob axis towards
+    ``goal_qpos``, release (and start over unless LIBERO's predicate holds: on from ``lo``,
+    off below ``hi``), retreat."""
+
+    def enter_approach(priv, mem):
+        joint = _knob_joint(priv, fixture)
+        xy, yaw, z = _knob_grasp(joint)
+        mem["grasp"] = {"xy": xy, "yaw": _closest_yaw(yaw, _yaw_of(np.asarray(priv["eef_mat"]))), "z": z}
+        # A hinge along +z turns the same way as the hand's yaw; along -z the other way.
+        mem["twist_sign"] = 1.0 if float(joint["axis"][2]) >= 0 else -1.0
+
+    def rise(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        g = mem["grasp"]
+        z = max(float(eef[2]), _path_top(priv, "", eef[:2], g["xy"], 0.06) + 0.08, g["z"] + 0.08)
+        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+
+    def above(priv, mem):
+        g = mem["grasp"]
+        return np.array([g["xy"][0], g["xy"][1], g["z"] + 0.08]), g["yaw"]
+
+    def descend(priv, mem):
+        g = mem["grasp"]
+        return np.array([g["xy"][0], g["xy"][1], g["z"]]), g["yaw"]
+
+    def enter_twist(priv, mem):
+        q = float(_knob_joint(priv, fixture)["qpos"])
+        mem["twist_yaw"] = mem["grasp"]["yaw"] + mem["twist_sign"] * (goal_qpos - q)
+
+    def twist(priv, mem):
+        g = mem["grasp"]
+        return np.array([g["xy"][0], g["xy"][1], g["z"]]), mem["twist_yaw"]
+
+    def check_release(priv, mem):
+        # The handle slipped out of the fingers: grasp and twist again.
+        q = float(_knob_joint(priv, fixture)["qpos"])
+        return None if (q >= lo if on else q < hi) else "regrasp"
+
+    def retreat(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        if "retreat" not in mem:
+            mem["retreat"] = np.array([eef[0], eef[1], eef[2] + 0.10])
+        return mem["retreat"], mem["twist_yaw"]
+
+    return [
+        Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
+        Phase("approach", OPEN, above, tol=0.012, z_tol=0.03, confirm=True, integrate=True),
+        Phase("descend", OPEN, descend, tol=0.01, z_tol=0.01, speed=0.6, confirm=True, integrate=True),
+        Phase("grasp", CLOSE, None, steps=14),
+        Phase("twist", CLOSE, twist, tol=0.02, on_enter=enter_twist),
+        Phase("release", OPEN, None, steps=10, check=check_release),
+        Phase("retreat", OPEN, retreat, tol=0.02),
+    ]
+
+
 # ----------------------------------------------------------------------------- episode
+
+
+# Objects placed on an unstable support keep moving after the harness's settle steps (the
+# bowl on the ramekin tips over to ~50 degrees in ~20 steps); planning waits for them, up to
+# this many steps.
+SETTLE_WAIT_STEPS = 40
+SETTLE_LIN_VEL, SETTLE_ANG_VEL = 0.02, 0.2  # m/s, rad/s
+
+
+def _settled(priv: dict[str, Any]) -> bool:
+    """Every movable body at rest (bodies without velocities in the snapshot count as resting)."""
+    for b in priv["bodies"].values():
+        if b["is_fixture"]:
+            continue
+        if (float(np.linalg.norm(b.get("lin_vel", np.zeros(3)))) > SETTLE_LIN_VEL
+                or float(np.linalg.norm(b.get("ang_vel", np.zeros(3)))) > SETTLE_ANG_VEL):
+            return False
+    return True
 
 
 def _restart_mem(mem: dict[str, Any], ban: bool = True) -> None:
@@ -669,6 +823,8 @@ class _Episode:
         out = np.zeros((self.horizon, 7), dtype=np.float32)
         out[:, 6] = OPEN
         if self.skills is None and self.status == RUNNING:
+            if step < SETTLE_WAIT_STEPS and not _settled(priv):
+                return out  # a bowl still tipping off a ramekin: plan on where it comes to rest
             try:
                 self.skills = plan_task(priv["goal"], priv)
                 self.mem = [{} for _ in self.skills]
@@ -753,12 +909,9 @@ class _Episode:
                 t.integ = np.clip(t.integ + 0.4 * err, -0.05, 0.05)
             t.measured = False
             t.count += 1
-            # Proportional velocity command: full speed beyond ~5 cm, slowing near the goal;
-            # near the reach limit the stretched arm carries more momentum, so long moves
-            # brake from 10 cm out (the last 3 cm at the normal gain).
-            base = _base_xy(priv)
-            far = float(np.linalg.norm(goal_pos[:2] - base)) > FAR_REACH and float(np.linalg.norm(err)) > 0.03
-            vel = np.clip((err + t.integ) * (10.0 if far else 20.0), -ph.speed, ph.speed)
+            # Proportional velocity command: full speed beyond ~5 cm, slowing near the goal.
+            gain = 10.0 if _brakes(priv, goal_pos, err, t.vel) else 20.0
+            vel = np.clip((err + t.integ) * gain, -ph.speed, ph.speed)
             n = np.linalg.norm(vel)
             if n > ph.speed:
                 vel *= ph.speed / n
@@ -770,8 +923,9 @@ class _Episode:
             if t.count > 60 and ph.name in ("approach", "descend"):
                 t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
                 _restart_mem(self.mem[t.skill])
-            elif t.count > 200 or (ph.stall_ok and t.count > 60):
-                # a lowering that has not arrived in 3 s rests on something: let go
+            elif t.count > 200 or (ph.stall_ok and t.count > (100 if ph.name == "carry" else 60)):
+                # a lowering that has not arrived in 3 s rests on something: let go; a carry
+                # gets 5 s (long carries crawl the last cm near the reach limit)
                 self._advance(t)
             return a
         return a

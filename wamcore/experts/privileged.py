@@ -97,13 +97,38 @@ def _joint_qpos(sim: Any, joints: list[str] | None) -> np.ndarray:
     return np.asarray(vals, dtype=np.float64)
 
 
+def _joint_info(sim: Any, joints: list[str] | None) -> list[dict[str, Any]]:
+    """Articulation joints (hinge/slide) with their world anchor and axis, range, and the
+    oriented boxes of the moving part (a stove knob's fin, a drawer's handle)."""
+    out = []
+    for j in joints or []:
+        jid = sim.model.joint_name2id(j)
+        jtype = int(sim.model.jnt_type[jid])
+        if jtype not in (2, 3):  # 2 slide, 3 hinge (free and ball joints are not articulation)
+            continue
+        body = int(sim.model.jnt_bodyid[jid])
+        out.append({
+            "name": str(j),
+            "type": "slide" if jtype == 2 else "hinge",
+            "qpos": float(sim.data.qpos[sim.model.get_joint_qpos_addr(j)]),
+            "range": np.array(sim.model.jnt_range[jid], dtype=np.float64),
+            "anchor": np.array(sim.data.xanchor[jid], dtype=np.float64),
+            "axis": np.array(sim.data.xaxis[jid], dtype=np.float64),
+            "part_obbs": _body_bbox(sim, body)[3],
+        })
+    return out
+
+
 def extract(env: Any) -> dict[str, Any]:
     """Snapshot of everything a scripted expert needs, in world coordinates.
 
     Keys: ``eef_pos`` (3,), ``eef_mat`` (3, 3), ``eef_vel`` (3,) (m/s) of the OSC control
     site, ``eef_quat``
     (xyzw), ``gripper_qpos`` (2,), ``bodies`` {name: {pos, quat (wxyz), mat, bbox_lo,
-    bbox_hi (root-body frame), geom_boxes (n, 6) world boxes of its collision geoms, geom_obbs (n, 15) their oriented boxes (centre, rotation row-major, half extents), is_fixture, joint_qpos, category}}, ``sites`` {region:
+    bbox_hi (root-body frame), geom_boxes (n, 6) world boxes of its collision geoms, geom_obbs (n, 15) their oriented boxes (centre, rotation row-major, half extents),
+    lin_vel (3,) m/s and ang_vel (3,) rad/s, is_fixture, joint_qpos, joints [{name, type
+    (hinge|slide), qpos, range, anchor, axis (world), part_obbs (the moving part's oriented
+    boxes)}], category}}, ``sites`` {region:
     {pos, mat, size, parent, is_zone}}, ``goal`` (list of [predicate, args...]),
     ``robot_base_pos`` (3,), ``initial_state``, ``obj_of_interest``, ``language``, ``problem_name``,
     ``articulation`` {name: {open_ranges, close_ranges, turnon_ranges, turnoff_ranges}},
@@ -131,6 +156,7 @@ def extract(env: Any) -> dict[str, Any]:
             bid = e.obj_body_id[name]
             quat = np.array(sim.data.body_xquat[bid], dtype=np.float64)
             lo, hi, geom_boxes, geom_obbs = _body_bbox(sim, bid)
+            bname = sim.model.body_id2name(bid)
             bodies[name] = {
                 "pos": np.array(sim.data.body_xpos[bid], dtype=np.float64),
                 "quat": quat,
@@ -139,9 +165,12 @@ def extract(env: Any) -> dict[str, Any]:
                 "bbox_hi": hi,
                 "geom_boxes": geom_boxes,
                 "geom_obbs": geom_obbs,
+                "lin_vel": np.array(sim.data.get_body_xvelp(bname), dtype=np.float64),
+                "ang_vel": np.array(sim.data.get_body_xvelr(bname), dtype=np.float64),
                 "is_fixture": bool(is_fixture),
                 "category": str(getattr(obj, "category_name", "")),
                 "joint_qpos": _joint_qpos(sim, list(getattr(obj, "joints", []) or [])),
+                "joints": _joint_info(sim, list(getattr(obj, "joints", []) or [])),
             }
             art = getattr(obj, "object_properties", {}).get("articulation")
             if art:
