@@ -34,3 +34,49 @@ def test_turns_on_the_stove():
         assert knob["qpos"] >= 0.5
     finally:
         env.close()
+
+
+def test_puts_the_bowl_in_the_drawer_and_pushes_it_shut():
+    # libero_10 3: "put the black bowl in the bottom drawer of the cabinet and close it"
+    from wamcore.experts.rollout import make_env
+
+    env, task, init = make_env("libero_10", 3)
+    try:
+        _check(run_episode(env, make_expert_policy(), "libero_10", 3, task.language, init[0], 0))
+    finally:
+        env.close()
+
+
+def test_swings_the_microwave_door_shut():
+    # libero_10 9 puts a mug in the microwave first (refused: under a roof); here the goal is
+    # only LIBERO's (close microwave_1): the door hinge must end inside its close range.
+    from wamcore.experts.policy import ScriptedExpert
+    from wamcore.experts.privileged import extract
+    from wamcore.experts.rollout import make_env
+
+    class CloseOnly(ScriptedExpert):
+        def predict(self, obs):
+            for p in obs.privileged:
+                p["goal"] = [["close", "microwave_1"]]
+            return super().predict(obs)
+
+    env, task, init = make_env("libero_10", 9)
+    try:
+        pol = CloseOnly()
+        run_episode(env, pol, "libero_10", 9, task.language, init[0], 0, max_steps=200)
+        assert pol.status("libero_10/9/0")["status"] == "done"
+        door = extract(env)["bodies"]["microwave_1"]["joints"][0]
+        assert door["qpos"] > -0.005  # LIBERO's Close: above the lower end of close_ranges
+    finally:
+        env.close()
+
+
+def test_pulls_the_middle_drawer_open():
+    # libero_goal 0 "open the middle drawer of the cabinet": a face-on grasp of the handle
+    from wamcore.experts.rollout import make_env
+
+    env, task, init = make_env("libero_goal", 0)
+    try:
+        _check(run_episode(env, make_expert_policy(), "libero_goal", 0, task.language, init[0], 0))
+    finally:
+        env.close()

@@ -13,9 +13,17 @@ from wamcore.experts.policy import (
     UnsupportedTask,
     _Episode,
     _brakes,
+    _door_geometry,
+    _door_push_pose,
+    _handle_grasp,
+    _region_roofed,
+    _region_slot,
+    _slide_of,
+    _slide_push,
     _knob_goal,
     _knob_grasp,
     _wrap,
+    open_slide,
     plan_task,
     turn_knob,
     _as_obbs,
@@ -244,3 +252,130 @@ def test_knob_twist_turns_the_hand_by_the_missing_angle():
     assert release.check(priv, mem) == "regrasp"  # still at 0.2 rad: off
     priv["bodies"]["flat_stove_1"]["joints"][0]["qpos"] = 0.7
     assert release.check(priv, mem) is None
+
+
+def _drawer(qpos=-0.146):
+    # a drawer sliding along +y from qpos: its handle bar (along x) is the front-most part
+    panel = np.concatenate([[0.0, 0.07 + qpos + 0.146, 0.95], np.eye(3).ravel(), [0.1, 0.004, 0.03]])
+    handle = np.concatenate([[0.0, 0.043 + qpos + 0.146, 0.946], np.eye(3).ravel(), [0.044, 0.008, 0.008]])
+    return {"name": "bottom", "type": "slide", "qpos": qpos, "range": np.array([-0.16, 0.01]),
+            "anchor": np.array([0.0, 0.29, 0.905]), "axis": np.array([0.0, 1.0, 0.0]),
+            "part_obbs": np.stack([panel, handle])}
+
+
+def test_drawer_push_starts_at_the_handle_and_travels_to_the_limit():
+    point, d, travel = _slide_push(_drawer(), 0.01)
+    np.testing.assert_allclose(d, [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(point, [0.0, 0.035, 0.946], atol=1e-9)  # the handle's front face
+    assert travel == pytest.approx(0.156)
+    # a drawer that is already shut (past the closed mark) pushes the other way, not at all far
+    _, d, travel = _slide_push(_drawer(qpos=0.01), 0.0)
+    np.testing.assert_allclose(d, [0.0, -1.0, 0.0])
+    assert travel == pytest.approx(0.01)
+
+
+def test_close_goals_order_and_refusals():
+    cab = _bowl([0.0, 0.29, 0.905], radius=0.12, height=0.3)
+    cab.update(is_fixture=True, joints=[_drawer()])
+    bowl = _bowl([0.0, -0.2, 0.9])
+    priv = _priv({"cabinet": cab, "bowl": bowl})
+    priv["sites"] = {"cabinet_bottom_region": {"pos": np.array([0.0, 0.156, 0.952]), "mat": np.eye(3),
+                                               "size": np.array([0.1, 0.08, 0.03]), "parent": "cabinet",
+                                               "is_zone": False, "joint_qpos": np.array([-0.146]),
+                                               "joints": ["bottom"]}}
+    priv["articulation"] = {"cabinet": {"open_ranges": [-0.16, -0.14], "close_ranges": [0.0, 0.005]}}
+    goal = [["close", "cabinet_bottom_region"], ["in", "bowl", "cabinet_bottom_region"]]
+    # "put the bowl in the drawer and close it": the close is planned after the bowl goes in
+    assert [n for n, _ in plan_task(goal, priv)] == ["in(bowl,cabinet_bottom_region)", "close(cabinet_bottom_region)"]
+    assert _slide_of(priv, "cabinet_bottom_region") == ("cabinet", "bottom", 0.005)
+    # a shut drawer that has no open range cannot take the bowl; a region without a sliding
+    # joint cannot be pushed shut
+    priv["sites"]["cabinet_bottom_region"]["joint_qpos"] = np.array([0.0])
+    del priv["articulation"]["cabinet"]["open_ranges"]
+    with pytest.raises(UnsupportedTask, match="closed articulated fixture that cannot be opened"):
+        plan_task(goal[1:], priv)
+    priv["sites"]["cabinet_bottom_region"]["joints"] = []
+    with pytest.raises(UnsupportedTask, match="one sliding joint"):
+        plan_task(goal[:1], priv)
+
+
+def test_region_under_a_roof_is_refused():
+    box = _bowl([0.0, 0.35, 0.92], radius=0.12, height=0.19)
+    roof = np.concatenate([[0.0, 0.35, 1.098], np.eye(3).ravel(), [0.1, 0.08, 0.01]])
+    floor = np.concatenate([[0.0, 0.35, 0.932], np.eye(3).ravel(), [0.1, 0.08, 0.012]])
+    box.update(is_fixture=True, geom_obbs=np.stack([roof, floor]))
+    priv = _priv({"microwave": box, "mug": _bowl([0.0, -0.1, 0.9])})
+    priv["sites"] = {"heating": {"pos": np.array([0.0, 0.35, 1.016]), "mat": np.eye(3), "size": np.array([0.1, 0.08, 0.08]),
+                                 "parent": "microwave", "is_zone": False, "joint_qpos": np.zeros(0), "joints": []}}
+    assert _region_roofed(priv, "heating")
+    with pytest.raises(UnsupportedTask, match="under a roof"):
+        plan_task([["in", "mug", "heating"]], priv)
+    box["geom_obbs"] = floor[None]  # open on top: planned
+    assert not _region_roofed(priv, "heating")
+    assert plan_task([["in", "mug", "heating"]], priv)
+
+
+def test_door_push_pose_follows_the_swing():
+    # a door hinged at the origin, open 90 degrees (panel along -y), closing by turning +z
+    panel = np.concatenate([[0.0, -0.13, 1.0], np.eye(3).ravel(), [0.012, 0.13, 0.09]])
+    joint = {"name": "door", "type": "hinge", "qpos": -math.pi / 2, "range": np.array([-2.1, 0.0]),
+             "anchor": np.array([0.0, 0.0, 1.0]), "axis": np.array([0.0, 0.0, 1.0]), "part_obbs": panel[None]}
+    geo = _door_geometry(joint, 0.0)
+    pos, n = _door_push_pose(geo, -math.pi / 2)
+    np.testing.assert_allclose(n, [1.0, 0.0], atol=1e-9)  # the panel swings towards +x
+    np.testing.assert_allclose(pos, [-0.06, -0.45 * 0.26, 0.99], atol=1e-9)  # on the -x side of the panel
+    pos, n = _door_push_pose(geo, 0.0)  # shut: the panel lies along +x, pushed towards +y
+    np.testing.assert_allclose(n, [0.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(pos[:2], [0.45 * 0.26, -0.06], atol=1e-9)
+
+
+def test_shared_region_slots_and_handle_grasp():
+    priv = _priv({})
+    priv["sites"] = {"cook": {"pos": np.array([0.0, 0.2, 0.9]), "mat": np.eye(3), "size": np.array([0.075, 0.05, 0.002])}}
+    a, b = _region_slot(priv, "cook", 0, 2), _region_slot(priv, "cook", 1, 2)
+    np.testing.assert_allclose(a + b, 0.0)  # symmetric about the centre
+    assert abs(a[1]) == 0.0 and 0.05 < abs(a[0] - b[0]) <= 0.09  # along the longer side
+    # a solid wide body with a thin upright bar 7 cm out is held by the bar; a bowl is not
+    core = np.concatenate([[0.0, 0.0, 0.97], np.eye(3).ravel(), [0.04, 0.033, 0.067]])
+    bar = np.concatenate([[0.0, -0.075, 1.0], np.eye(3).ravel(), [0.007, 0.019, 0.028]])
+    pot = _bowl([0.0, 0.0, 0.97], radius=0.04, height=0.13)
+    pot.update(bbox_lo=np.array([-0.041, -0.094, -0.067]), bbox_hi=np.array([0.041, 0.033, 0.067]),
+               geom_obbs=np.stack([core, bar]))
+    priv["bodies"] = {"pot": pot}
+    xy, z, yaw = _handle_grasp(priv, "pot")
+    np.testing.assert_allclose(xy, [0.0, -0.075])
+    assert z == pytest.approx(1.005) and yaw == 0.0  # closing along x, across the 1.4 cm bar
+    g = _grasp_plan(priv, "pot")
+    np.testing.assert_allclose(g["xy"], [0.0, -0.075])
+    assert g["ang"] is None
+    wall = np.concatenate([[0.05, 0.0, 0.925], np.eye(3).ravel(), [0.004, 0.02, 0.025]])
+    bowl = _bowl([0.0, 0.0, 0.9])
+    bowl["geom_obbs"] = wall[None]  # hollow: the probe 3 cm below the rim is in no geom
+    priv["bodies"] = {"bowl": bowl}
+    assert _handle_grasp(priv, "bowl") is None
+
+
+def test_open_goal_pulls_first_and_faces_the_handle():
+    cab = _bowl([0.0, 0.29, 0.905], radius=0.12, height=0.3)
+    cab.update(is_fixture=True, joints=[_drawer(qpos=0.0)])
+    priv = _priv({"cabinet": cab, "bowl": _bowl([0.0, -0.2, 0.9])})
+    priv["sites"] = {"cabinet_bottom_region": {"pos": np.array([0.0, 0.30, 0.952]), "mat": np.eye(3),
+                                               "size": np.array([0.1, 0.08, 0.03]), "parent": "cabinet",
+                                               "is_zone": False, "joint_qpos": np.array([0.0]),
+                                               "joints": ["bottom"]}}
+    priv["articulation"] = {"cabinet": {"open_ranges": [-0.16, -0.14], "close_ranges": [0.0, 0.005]}}
+    assert _slide_of(priv, "cabinet_bottom_region", "open_ranges") == ("cabinet", "bottom", pytest.approx(-0.15))
+    # "put the bowl inside" a shut drawer: it is pulled open first
+    names = [n for n, _ in plan_task([["in", "bowl", "cabinet_bottom_region"]], priv)]
+    assert names == ["open(cabinet_bottom_region)", "in(bowl,cabinet_bottom_region)"]
+    phases = open_slide("cabinet", "bottom", -0.15)
+    mem = {}
+    phases[0].on_enter(priv, mem)
+    # the handle comes towards the robot (-y here): the hand faces +y, fingers closing vertically
+    np.testing.assert_allclose(mem["pull"]["d"], [0.0, -1.0, 0.0], atol=1e-9)
+    rot = mem["pull"]["rot"]
+    np.testing.assert_allclose(rot[:, 2], [0.0, 1.0, 0.0], atol=1e-9)  # approach axis into the cabinet
+    assert abs(rot[2, 0]) == pytest.approx(1.0)  # closing axis vertical
+    assert mem["pull"]["travel"] == pytest.approx(0.15)
+    # 1.2 cm in front of the handle's front face (0.181 with the drawer shut)
+    np.testing.assert_allclose(mem["pull"]["grasp"], [0.0, 0.181 + 0.012, 0.946], atol=1e-9)

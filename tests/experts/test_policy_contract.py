@@ -46,7 +46,7 @@ def test_unsupported_goal_reports_status(object_env):
     # this scene has no stove: the refusal names the goal and why
     assert st["status"] == "unsupported" and "turnon flat_stove_1" in st["reason"] and "no such body" in st["reason"]
     assert np.all(out[..., :6] == 0)
-    priv["goal"] = [["open", "basket_1"]]
+    priv["goal"] = [["stack", "alphabet_soup_1", "basket_1"]]
     pol.reset(["ep1"])
     pol.predict(ObservationBatch(instructions=["x"], images={}, state=np.zeros((1, 8), np.float32),
                                  episode_ids=["ep1"], steps=np.asarray([0]), privileged=[priv]))

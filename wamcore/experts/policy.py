@@ -52,7 +52,7 @@ def _predict_step(pos: np.ndarray, vel: np.ndarray, a_pos: np.ndarray) -> tuple[
 OPEN, CLOSE = -1.0, 1.0
 
 # Goal predicates this expert plans for. Anything else makes the episode "unsupported".
-SUPPORTED_PREDICATES = ("on", "in", "turnon", "turnoff")
+SUPPORTED_PREDICATES = ("on", "in", "turnon", "turnoff", "close", "open")
 
 # Status strings returned by ScriptedExpert.status().
 RUNNING, DONE, UNSUPPORTED, FAILED = "running", "done", "unsupported", "failed"
@@ -98,7 +98,20 @@ def _down_mat(yaw: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
 
+def _hand_mat(yaw: float, pitch: float, d: np.ndarray) -> np.ndarray:
+    """``_down_mat(yaw)`` with the approach axis tilted by ``pitch`` towards the horizontal
+    direction ``d``: fingertips leading, the wrist and forearm trailing behind them."""
+    d = np.asarray(d, dtype=np.float64)[:2]
+    d = d / (np.linalg.norm(d) + 1e-12)
+    return _expmap(np.array([d[1], -d[0], 0.0]) * pitch) @ _down_mat(yaw)
+
+
 def _yaw_of(mat: np.ndarray) -> float:
+    """Yaw of a hand pointing down. A hand turned far from down (after pulling a drawer
+    handle face-on) gets the yaw of the nearest down orientation, so turning back is the
+    shortest rotation rather than a wrist twist to its limit."""
+    if mat[2, 2] > -0.7:
+        return math.atan2(mat[0, 1] + mat[1, 0], mat[0, 0] - mat[1, 1])
     return math.atan2(mat[1, 0], mat[0, 0])
 
 
@@ -394,6 +407,9 @@ def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = Non
         depth = min(0.03, 0.5 * height)
         z = max(box.top - depth, box.bottom + 0.012)
         xy = c[:2]
+    elif (handle := _handle_grasp(priv, obj)) is not None:
+        # Too wide and closed on top (a moka pot): hold it by its handle.
+        xy, z, yaw = handle
     else:
         # Too wide (bowls, plates, mugs): grasp the rim wall, fingers across it radially.
         boxes = _obstacle_boxes(priv, obj)
@@ -418,6 +434,31 @@ def _grasp_plan(priv: dict[str, Any], obj: str, banned: list[float] | None = Non
     return {"xy": np.asarray(xy, dtype=np.float64), "z": float(z), "yaw": float(yaw), "ang": ang}
 
 
+def _handle_grasp(priv: dict[str, Any], obj: str) -> tuple[np.ndarray, float, float] | None:
+    """(xy, z, yaw) on the handle of a wide object that is solid below its top (no bowl
+    or mug cavity 3 cm down), or None. The handle is its thin upright geom (4 cm or taller)
+    that sticks out furthest (over 5 cm from the body origin); the fingers close across its
+    thin side."""
+    b = priv["bodies"][obj]
+    obbs = _as_obbs(b.get("geom_obbs", np.zeros((0, 15))))
+    if len(obbs) == 0:
+        return None
+    box = _box(priv, obj)
+    c = box.center
+    probe = np.array([[c[0], c[1], box.top - 0.03]])
+    if float(_obb_distance(obbs, probe).min()) > 0.0:
+        return None  # open on top: a rim grasp
+    rot = obbs[:, 3:12].reshape(-1, 3, 3)
+    world_half = np.einsum("nij,nj->ni", np.abs(rot), obbs[:, 12:])
+    dist = np.linalg.norm(obbs[:, :2] - np.asarray(b["pos"])[:2], axis=1)
+    ok = (world_half[:, :2].min(axis=1) < 0.01) & (world_half[:, 2] > 0.02) & (dist > 0.05)
+    if not ok.any():
+        return None
+    k = int(np.argmax(np.where(ok, dist, -np.inf)))
+    yaw = 0.0 if world_half[k, 0] < world_half[k, 1] else math.pi / 2
+    return obbs[k, :2].copy(), float(obbs[k, 2]) + 0.005, yaw
+
+
 def _rim_grasp(priv: dict[str, Any], obj: str, ang: float) -> tuple[np.ndarray, float]:
     """Grasp point (xy, z) for the rim side ``ang``. Beyond REACH_SOFT it slides towards the
     robot, up to 2.5 cm (past the wall's outer face: the fingers still straddle the wall),
@@ -439,8 +480,10 @@ def _grasp_point(priv: dict[str, Any], obj: str, g: dict[str, Any]) -> tuple[np.
     return _rim_grasp(priv, obj, g["ang"])
 
 
-def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[str, Any]:
-    """Where the held object's centre (xy) and bottom (z) should go."""
+def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str,
+                slot: np.ndarray | None = None) -> dict[str, Any]:
+    """Where the held object's centre (xy) and bottom (z) should go; ``slot`` shifts a
+    placement on a region shared with other objects."""
     if target in priv["bodies"]:
         tb = _box(priv, target)
         xy = np.asarray(priv["bodies"][target]["pos"])[:2].copy()
@@ -465,7 +508,8 @@ def _place_spec(priv: dict[str, Any], obj: str, pred: str, target: str) -> dict[
                 top = max(top, _box(priv, parent).top)
             return {"xy": pos[:2], "bottom": pos[2] - half[2] + 0.03, "top": top,
                     "center_z_max": pos[2] + half[2] - 0.01}
-        return {"xy": pos[:2], "bottom": pos[2] + half[2] + 0.01, "top": pos[2] + half[2]}
+        xy = pos[:2] if slot is None else pos[:2] + np.asarray(slot)
+        return {"xy": xy, "bottom": pos[2] + half[2] + 0.01, "top": pos[2] + half[2]}
     raise UnsupportedTask(f"goal target {target!r} is neither a body nor a site")
 
 
@@ -500,11 +544,11 @@ def _path_top(priv: dict[str, Any], exclude: str, a: np.ndarray, b: np.ndarray, 
     return float(top)
 
 
-def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
+def pick_place(obj: str, pred: str, target: str, slot: np.ndarray | None = None) -> list[Phase]:
     """Approach above, descend, grasp, lift, carry, lower, release, retreat."""
 
     def enter_approach(priv, mem):
-        mem["grasp"] = _grasp_plan(priv, obj, mem.get("_banned"), _place_spec(priv, obj, pred, target)["xy"])
+        mem["grasp"] = _grasp_plan(priv, obj, mem.get("_banned"), _place_spec(priv, obj, pred, target, slot)["xy"])
         mem["obj_z0"] = _box(priv, obj).bottom
         mem["obj_xy0"] = _box(priv, obj).center[:2].copy()
 
@@ -540,7 +584,7 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
     def enter_lift(priv, mem):
         box = _box(priv, obj)
         eef = np.asarray(priv["eef_pos"])
-        spec = _place_spec(priv, obj, pred, target)
+        spec = _place_spec(priv, obj, pred, target, slot)
         mem["place"] = spec
         # bodies within the object's own half width (+2 cm) of the straight path count
         margin = float(max(box.half[:2])) + 0.02
@@ -623,24 +667,71 @@ def pick_place(obj: str, pred: str, target: str) -> list[Phase]:
 
 def plan_task(goal: list[list[str]], priv: dict[str, Any]) -> list[tuple[str, list[Phase]]]:
     """Skill sequence for a conjunction of goal predicates; raises UnsupportedTask."""
-    skills = []
+    skills, turning, opening, closing = [], [], [], []
+    # Several objects set on one region (both moka pots on the stove) get side-by-side slots.
+    shared = [g[2] for g in goal if g[0].lower() == "on" and len(g) > 2 and g[2] in priv["sites"]]
+    slots: dict[str, int] = {}
     for g in goal:
         pred = g[0].lower()
         if pred not in SUPPORTED_PREDICATES:
             raise UnsupportedTask(f"goal predicate ({' '.join(g)}) has no scripted skill")
         if pred in ("turnon", "turnoff"):
             try:
-                skills.append((f"{pred}({g[1]})", turn_knob(g[1], *_knob_goal(priv, g), on=pred == "turnon")))
+                turning.append((f"{pred}({g[1]})", turn_knob(g[1], *_knob_goal(priv, g), on=pred == "turnon")))
+            except UnsupportedTask as exc:
+                raise UnsupportedTask(f"({' '.join(g)}): {exc}") from None
+            continue
+        if pred == "open":
+            try:
+                opening.append((f"open({g[1]})", open_slide(*_slide_of(priv, g[1], "open_ranges"))))
+            except UnsupportedTask as exc:
+                raise UnsupportedTask(f"({' '.join(g)}): {exc}") from None
+            continue
+        if pred == "close":
+            try:
+                if g[1] in priv["bodies"]:  # a door on a fixture (the microwave)
+                    closing.append((f"close({g[1]})", close_hinge(*_hinge_of(priv, g[1]))))
+                else:  # a region: the drawer behind it
+                    closing.append((f"close({g[1]})", close_slide(*_slide_of(priv, g[1]))))
             except UnsupportedTask as exc:
                 raise UnsupportedTask(f"({' '.join(g)}): {exc}") from None
             continue
         obj, target = g[1], g[2]
         if obj not in priv["bodies"] or priv["bodies"][obj]["is_fixture"]:
             raise UnsupportedTask(f"({' '.join(g)}): {obj!r} is not a movable object")
-        if target in priv["sites"] and priv["sites"][target]["joint_qpos"].size:
-            raise UnsupportedTask(f"({' '.join(g)}): target inside an articulated fixture")
-        skills.append((f"{pred}({obj},{target})", pick_place(obj, pred, target)))
-    return skills
+        opened = any(o[0].lower() == "open" and o[1] == target for o in goal)  # opened first
+        if (target in priv["sites"] and priv["sites"][target]["joint_qpos"].size and not opened
+                and not _region_open(priv, target)):
+            # a shut drawer ("open the top drawer and put the bowl inside" has only the In):
+            # pull it open first
+            try:
+                opening.append((f"open({target})", open_slide(*_slide_of(priv, target, "open_ranges"))))
+                opened = True
+            except UnsupportedTask as exc:
+                raise UnsupportedTask(f"({' '.join(g)}): target inside a closed articulated fixture "
+                                      f"that cannot be opened ({exc})") from None
+        if pred == "in" and target in priv["sites"] and not opened and _region_roofed(priv, target):
+            raise UnsupportedTask(f"({' '.join(g)}): target under a roof (a microwave); placing from the "
+                                  "side is not scripted")
+        slot = None
+        if pred == "on" and shared.count(target) > 1:
+            slot = _region_slot(priv, target, slots.get(target, 0), shared.count(target))
+            slots[target] = slots.get(target, 0) + 1
+        skills.append((f"{pred}({obj},{target})", pick_place(obj, pred, target, slot)))
+    # Knobs first (objects set on a stove can block its knob), then drawers to open ("open
+    # the top drawer and put the bowl inside"); closing last: "put the bowl in the drawer and
+    # close it" lists the close first.
+    return turning + opening + skills + closing
+
+
+def _region_slot(priv: dict[str, Any], region: str, i: int, n: int) -> np.ndarray:
+    """Offset of the i-th of n placements on one region: spread along its longer side,
+    at most 4.5 cm apart from the centre, within the region."""
+    s = priv["sites"][region]
+    half = (np.abs(np.asarray(s["mat"])) @ np.asarray(s["size"], dtype=np.float64))[:2]
+    axis = np.eye(2)[int(np.argmax(half))]
+    step = min(0.09, 2 * float(half.max()) * 0.6 / max(n - 1, 1))
+    return axis * step * (i - (n - 1) / 2)
 
 
 def _knob_joint(priv: dict[str, Any], fixture: str) -> dict[str, Any]:
@@ -739,6 +830,290 @@ def turn_knob(fixture: str, goal_qpos: float, lo: float, hi: float, on: bool = T
         Phase("twist", CLOSE, twist, tol=0.02, on_enter=enter_twist),
         Phase("release", OPEN, None, steps=10, check=check_release),
         Phase("retreat", OPEN, retreat, tol=0.02),
+    ]
+
+
+def _region_roofed(priv: dict[str, Any], region: str) -> bool:
+    """Whether a geom of the region's fixture lies over the region's centre, above its
+    bottom: a top-down hand cannot reach in (the microwave's roof; a drawer pulled out is
+    open above)."""
+    s = priv["sites"][region]
+    body = priv["bodies"].get(s["parent"])
+    if body is None or "geom_obbs" not in body:
+        return False
+    obbs = _as_obbs(body["geom_obbs"])
+    rot = obbs[:, 3:12].reshape(-1, 3, 3)
+    world_half = np.einsum("nij,nj->ni", np.abs(rot), obbs[:, 12:])
+    half = np.abs(np.asarray(s["mat"])) @ np.asarray(s["size"], dtype=np.float64)
+    c = np.asarray(s["pos"], dtype=np.float64)
+    over = np.all(np.abs(obbs[:, :2] - c[:2]) <= world_half[:, :2], axis=1)
+    above = obbs[:, 2] - world_half[:, 2] > c[2] - half[2] + 0.05
+    return bool(np.any(over & above))
+
+
+def _region_open(priv: dict[str, Any], region: str) -> bool:
+    """Whether every joint of an articulated region (a drawer) is open by its fixture's
+    open range (LIBERO's cabinets: open below -0.14 m; a little slack)."""
+    site = priv["sites"][region]
+    rng = priv.get("articulation", {}).get(site["parent"], {}).get("open_ranges")
+    if not rng:
+        return False
+    return bool(np.all(np.asarray(site["joint_qpos"]) < max(rng) + 0.03))
+
+
+def _slide_of(priv: dict[str, Any], region: str, key: str = "close_ranges") -> tuple[str, str, float]:
+    """(fixture, joint name, goal position) of the drawer behind a region: closed just past
+    LIBERO's close threshold (``close_ranges``, at the joint's limit), or open in the middle
+    of ``open_ranges``."""
+    site = priv["sites"].get(region)
+    if site is None:
+        raise UnsupportedTask(f"{region!r} is not a region of the scene")
+    fixture = site["parent"]
+    joints = {j["name"]: j for j in priv["bodies"].get(fixture, {}).get("joints", [])}
+    names = [n for n in site.get("joints", []) if n in joints and joints[n]["type"] == "slide"]
+    if len(names) != 1:
+        raise UnsupportedTask(f"{region!r}: expected one sliding joint (a drawer), found {len(names)}")
+    rng = priv.get("articulation", {}).get(fixture, {}).get(key)
+    if not rng:
+        raise UnsupportedTask(f"{fixture!r} has no {key}")
+    j = joints[names[0]]
+    goal = max(rng) if key == "close_ranges" else (min(rng) + max(rng)) / 2
+    return fixture, names[0], float(np.clip(goal, j["range"][0], j["range"][1]))
+
+
+def _slide_push(joint: dict[str, Any], closed_q: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Where to push a drawer shut: the centre of the moving part's front-most geom (the
+    handle) as seen along the closing direction ``d`` (unit, world), and the travel."""
+    d = np.asarray(joint["axis"], dtype=np.float64) * np.sign(closed_q - joint["qpos"] or 1.0)
+    d = d / (np.linalg.norm(d) + 1e-12)
+    obbs = _as_obbs(joint["part_obbs"])
+    rot = obbs[:, 3:12].reshape(-1, 3, 3)
+    # each box's face on the -d side, as a coordinate along d
+    faces = obbs[:, :3] @ d - np.einsum("ni,ni->n", np.abs(np.einsum("nji,j->ni", rot, d)), obbs[:, 12:])
+    k = int(np.argmin(faces))
+    point = obbs[k, :3] - d * (float(obbs[k, :3] @ d) - float(faces[k]))
+    return point, d, abs(float(closed_q - joint["qpos"]))
+
+
+PUSH_PITCH = 0.6  # rad
+HOME_OFFSET = np.array([0.45, 0.0, 0.26])  # LIBERO's start pose of the hand, from the robot base
+
+
+def open_slide(fixture: str, joint_name: str, open_q: float) -> list[Phase]:
+    """Pull a drawer open: the hand turned to face the handle (fingers closing vertically
+    across the bar: the gap behind it is too narrow for a finger from above), grasp, pull
+    along the slide to ``open_q``, let go, back off."""
+
+    def joint(priv):
+        return {j["name"]: j for j in priv["bodies"][fixture]["joints"]}[joint_name]
+
+    def enter(priv, mem):
+        j = joint(priv)
+        # the pull direction is where the handle goes: along the axis, towards open_q
+        point, d_close, _ = _slide_push(j, j["qpos"] + (1.0 if open_q < j["qpos"] else -1.0))
+        d = -d_close  # the handle's front face looks along the pull
+        # closing axis along the pull; pitching the hand back by 90 degrees turns it vertical
+        yaw = math.atan2(d[1], d[0])
+        mem["pull"] = {"grasp": point - d * 0.012, "d": d, "travel": abs(open_q - j["qpos"]),
+                       "rot": _hand_mat(yaw, -math.pi / 2, d)}
+
+    def rise(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        p = mem["pull"]
+        z = max(float(eef[2]), _path_top(priv, "", eef[:2], p["grasp"][:2], 0.06) + 0.08)
+        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+
+    def front(priv, mem):
+        p = mem["pull"]
+        return p["grasp"] + p["d"] * 0.10, p["rot"]
+
+    def insert(priv, mem):
+        p = mem["pull"]
+        return p["grasp"], p["rot"]
+
+    def pull(priv, mem):
+        p = mem["pull"]
+        return p["grasp"] + p["d"] * (p["travel"] + 0.02), p["rot"]
+
+    def check_release(priv, mem):
+        q = float(joint(priv)["qpos"])
+        ok = abs(q - open_q) < 0.03 or mem.get("_replans", 0) >= 2
+        return None if ok else "replan"
+
+    def back(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        if "back" not in mem:
+            mem["back"] = eef + mem["pull"]["d"] * 0.08 + np.array([0.0, 0.0, 0.05])
+        return mem["back"], mem["pull"]["rot"]
+
+    def home(priv, mem):
+        base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.912])))
+        return base + HOME_OFFSET, _yaw_of(np.asarray(priv["eef_mat"]))
+
+    return [
+        Phase("rise", OPEN, rise, tol=0.02, on_enter=enter),
+        Phase("front", OPEN, front, tol=0.015, z_tol=0.015, confirm=True, integrate=True),
+        Phase("insert", OPEN, insert, tol=0.01, z_tol=0.01, speed=0.5, confirm=True, integrate=True),
+        Phase("grasp", CLOSE, None, steps=14),
+        Phase("pull", CLOSE, pull, tol=0.015, speed=0.5, stall_ok=True),
+        Phase("release", OPEN, None, steps=10, check=check_release),
+        Phase("back", OPEN, back, tol=0.02),
+        # the face-on hand leaves the wrist near its limits: go back to the start pose
+        # (gripper down above the table) before the next skill
+        Phase("home", OPEN, home, tol=0.05, z_tol=0.08),
+    ]
+
+
+def _hinge_of(priv: dict[str, Any], fixture: str) -> tuple[str, str, float]:
+    """(fixture, joint name, closed angle) of a fixture's door: its one hinge, closed at the
+    end of LIBERO's close range."""
+    joints = [j for j in priv["bodies"][fixture].get("joints", []) if j["type"] == "hinge"]
+    if len(joints) != 1:
+        raise UnsupportedTask(f"{fixture!r}: expected one hinge (a door), found {len(joints)}")
+    rng = priv.get("articulation", {}).get(fixture, {}).get("close_ranges")
+    if not rng:
+        raise UnsupportedTask(f"{fixture!r} has no close_ranges")
+    j = joints[0]
+    return fixture, j["name"], float(np.clip(max(rng), j["range"][0], j["range"][1]))
+
+
+def _door_geometry(joint: dict[str, Any], closed_q: float) -> dict[str, Any]:
+    """The door's swing, read off its largest geom (the panel): hinge point, the panel's
+    direction from the hinge at the current angle, its length, and the turn direction."""
+    obbs = _as_obbs(joint["part_obbs"])
+    panel = obbs[int(np.argmax(np.prod(obbs[:, 12:], axis=1)))]
+    anchor = np.asarray(joint["anchor"], dtype=np.float64)
+    d = panel[:2] - anchor[:2]
+    length = 2.0 * float(np.linalg.norm(d))
+    # world turn (about +z) per unit joint angle, and which way closing turns
+    per_q = float(np.sign(joint["axis"][2]) or 1.0)
+    return {"anchor": anchor, "u0": d / (np.linalg.norm(d) + 1e-12), "q0": float(joint["qpos"]),
+            "length": length, "per_q": per_q, "turn": float(np.sign((closed_q - joint["qpos"]) * per_q) or 1.0),
+            "z": float(panel[2])}
+
+
+def _door_push_pose(geo: dict[str, Any], q: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hand position beside the door at angle ``q`` (on the side it swings towards, 6 cm
+    off the panel, 45 % of the way out from the hinge) and the swing direction there."""
+    a = (q - geo["q0"]) * geo["per_q"]
+    c, s = math.cos(a), math.sin(a)
+    u = np.array([c * geo["u0"][0] - s * geo["u0"][1], s * geo["u0"][0] + c * geo["u0"][1]])
+    n = geo["turn"] * np.array([-u[1], u[0]])
+    xy = geo["anchor"][:2] + 0.45 * geo["length"] * u - 0.06 * n
+    return np.array([xy[0], xy[1], geo["z"] - 0.01]), n
+
+
+def close_hinge(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
+    """Swing a door shut: closed hand beside the panel, then a sweep along the door's arc
+    that keeps aiming 0.4 rad ahead of the measured angle, back off, up."""
+
+    def joint(priv):
+        return {j["name"]: j for j in priv["bodies"][fixture]["joints"]}[joint_name]
+
+    def orient(n, priv):
+        # gripper down, thin side leading (a pitched hand here twists the wrist to its limit)
+        return _closest_yaw(math.atan2(n[1], n[0]) + math.pi / 2, _yaw_of(np.asarray(priv["eef_mat"])))
+
+    def enter(priv, mem):
+        mem["door"] = _door_geometry(joint(priv), closed_q)
+        start, n = _door_push_pose(mem["door"], mem["door"]["q0"])
+        mem["push"] = {"start": start, "rot": orient(n, priv)}
+
+    def rise(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        p = mem["push"]
+        z = max(float(eef[2]), _path_top(priv, "", eef[:2], p["start"][:2], 0.06) + 0.08)
+        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+
+    def above(priv, mem):
+        z = max(mem["push"]["start"][2] + 0.10, _box(priv, fixture).top + 0.05)
+        return np.array([*mem["push"]["start"][:2], z]), mem["push"]["rot"]
+
+    def descend(priv, mem):
+        return mem["push"]["start"], mem["push"]["rot"]
+
+    def sweep(priv, mem):
+        geo = mem["door"]
+        q = float(joint(priv)["qpos"])
+        step = 0.4 * np.sign(closed_q - geo["q0"])
+        lead = q + step
+        # past the closed angle by at most 0.15 rad: the door stops there and is pressed shut
+        lead = min(lead, closed_q + 0.15) if step > 0 else max(lead, closed_q - 0.15)
+        pos, n = _door_push_pose(geo, lead)
+        return pos, orient(n, priv)
+
+    def check_back(priv, mem):
+        q = float(joint(priv)["qpos"])
+        return None if abs(q - closed_q) < 0.01 or mem.get("_replans", 0) >= 2 else "replan"
+
+    def back(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        if "back" not in mem:
+            _, n = _door_push_pose(mem["door"], float(joint(priv)["qpos"]))
+            mem["back"] = np.array([eef[0] - 0.06 * n[0], eef[1] - 0.06 * n[1], eef[2] + 0.08])
+        return mem["back"], _yaw_of(np.asarray(priv["eef_mat"]))
+
+    return [
+        Phase("rise", CLOSE, rise, tol=0.02, on_enter=enter),
+        Phase("approach", CLOSE, above, tol=0.02, z_tol=0.03, confirm=True, integrate=True),
+        Phase("descend", CLOSE, descend, tol=0.015, z_tol=0.015, speed=0.6, confirm=True, integrate=True),
+        Phase("sweep", CLOSE, sweep, tol=0.01, speed=0.5, stall_ok=True, confirm=True),
+        Phase("release", OPEN, None, steps=8),
+        Phase("back", OPEN, back, tol=0.02, check=check_back, confirm=True),
+    ]
+
+
+def close_slide(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
+    """Push a drawer shut: closed gripper in front of its handle, a straight push along
+    the slide until the drawer stops at its limit, then back off and up."""
+
+    def joint(priv):
+        return {j["name"]: j for j in priv["bodies"][fixture]["joints"]}[joint_name]
+
+    def enter(priv, mem):
+        point, d, travel = _slide_push(joint(priv), closed_q)
+        start = point - d * 0.04
+        yaw = _closest_yaw(math.atan2(d[1], d[0]) + math.pi / 2, _yaw_of(np.asarray(priv["eef_mat"])))
+        # fingertips tilted towards the drawer, so the forearm stays clear of the cabinet face
+        mem["push"] = {"start": start, "end": point + d * (travel + 0.01), "d": d,
+                       "yaw": _hand_mat(yaw, PUSH_PITCH, d)}
+
+    def rise(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        p = mem["push"]
+        z = max(float(eef[2]), _path_top(priv, "", eef[:2], p["start"][:2], 0.06) + 0.08)
+        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+
+    def above(priv, mem):
+        p = mem["push"]
+        return p["start"] + np.array([0.0, 0.0, 0.10]), p["yaw"]
+
+    def descend(priv, mem):
+        p = mem["push"]
+        return p["start"], p["yaw"]
+
+    def push(priv, mem):
+        p = mem["push"]
+        return p["end"], p["yaw"]
+
+    def check_back(priv, mem):
+        # still open: the push slipped off the handle; start over from where the drawer is now
+        q = float(joint(priv)["qpos"])
+        return None if abs(q - closed_q) < 0.01 or mem.get("_replans", 0) >= 2 else "replan"
+
+    def back(priv, mem):
+        eef = np.asarray(priv["eef_pos"])
+        if "back" not in mem:
+            mem["back"] = eef - mem["push"]["d"] * 0.05 + np.array([0.0, 0.0, 0.08])
+        return mem["back"], mem["push"]["yaw"]
+
+    return [
+        Phase("rise", CLOSE, rise, tol=0.02, on_enter=enter),
+        Phase("approach", CLOSE, above, tol=0.02, z_tol=0.03, confirm=True, integrate=True),
+        Phase("descend", CLOSE, descend, tol=0.015, z_tol=0.015, speed=0.6, confirm=True, integrate=True),
+        Phase("push", CLOSE, push, tol=0.01, speed=0.5, stall_ok=True),
+        Phase("release", OPEN, None, steps=8),  # the hand opens as it lets go, as in a demonstration
+        Phase("back", OPEN, back, tol=0.02, check=check_back, confirm=True),
     ]
 
 
@@ -883,7 +1258,9 @@ class _Episode:
                 return a
             goal_pos, goal_yaw = ph.target(view, mem)
             err = goal_pos - t.pos
-            rot_err = _rotvec(_down_mat(goal_yaw) @ t.mat.T)
+            # a yaw (gripper down), or a full hand orientation (a pitched push)
+            goal_mat = goal_yaw if isinstance(goal_yaw, np.ndarray) else _down_mat(goal_yaw)
+            rot_err = _rotvec(goal_mat @ t.mat.T)
             # Tilt sags by up to ~0.14 rad far out and high up; a few degrees of tilt do not
             # matter for a grasp from above, the yaw does.
             close = (np.linalg.norm(err) < ph.tol if ph.z_tol is None

@@ -129,7 +129,7 @@ def extract(env: Any) -> dict[str, Any]:
     lin_vel (3,) m/s and ang_vel (3,) rad/s, is_fixture, joint_qpos, joints [{name, type
     (hinge|slide), qpos, range, anchor, axis (world), part_obbs (the moving part's oriented
     boxes)}], category}}, ``sites`` {region:
-    {pos, mat, size, parent, is_zone}}, ``goal`` (list of [predicate, args...]),
+    {pos, mat, size, parent, is_zone, joint_qpos, joints (names, in the parent's joints)}}, ``goal`` (list of [predicate, args...]),
     ``robot_base_pos`` (3,), ``initial_state``, ``obj_of_interest``, ``language``, ``problem_name``,
     ``articulation`` {name: {open_ranges, close_ranges, turnon_ranges, turnoff_ranges}},
     ``success`` (bool).
@@ -195,6 +195,7 @@ def extract(env: Any) -> dict[str, Any]:
             "parent": "" if parent is None else str(parent),
             "is_zone": type(site).__name__ == "TargetZone",
             "joint_qpos": _joint_qpos(sim, list(getattr(site, "joints", None) or [])),
+            "joints": [str(j) for j in (getattr(site, "joints", None) or [])],
         }
 
     pp = e.parsed_problem
