@@ -881,18 +881,27 @@ def _slide_of(priv: dict[str, Any], region: str, key: str = "close_ranges") -> t
     return fixture, names[0], float(np.clip(goal, j["range"][0], j["range"][1]))
 
 
-def _slide_push(joint: dict[str, Any], closed_q: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Where to push a drawer shut: the centre of the moving part's front-most geom (the
-    handle) as seen along the closing direction ``d`` (unit, world), and the travel."""
-    d = np.asarray(joint["axis"], dtype=np.float64) * np.sign(closed_q - joint["qpos"] or 1.0)
-    d = d / (np.linalg.norm(d) + 1e-12)
+def _slide_dir(joint: dict[str, Any], target_q: float) -> np.ndarray:
+    """World direction (unit) in which a slide's part moves on the way to ``target_q``."""
+    d = np.asarray(joint["axis"], dtype=np.float64) * np.sign(target_q - joint["qpos"] or 1.0)
+    return d / (np.linalg.norm(d) + 1e-12)
+
+
+def _part_face(joint: dict[str, Any], n: np.ndarray) -> np.ndarray:
+    """Centre of the face that looks along ``n`` on the moving part's outermost geom in that
+    direction (a drawer's handle, seen from the front)."""
     obbs = _as_obbs(joint["part_obbs"])
     rot = obbs[:, 3:12].reshape(-1, 3, 3)
-    # each box's face on the -d side, as a coordinate along d
-    faces = obbs[:, :3] @ d - np.einsum("ni,ni->n", np.abs(np.einsum("nji,j->ni", rot, d)), obbs[:, 12:])
-    k = int(np.argmin(faces))
-    point = obbs[k, :3] - d * (float(obbs[k, :3] @ d) - float(faces[k]))
-    return point, d, abs(float(closed_q - joint["qpos"]))
+    faces = obbs[:, :3] @ n + np.einsum("ni,ni->n", np.abs(np.einsum("nji,j->ni", rot, n)), obbs[:, 12:])
+    k = int(np.argmax(faces))
+    return obbs[k, :3] + n * (float(faces[k]) - float(obbs[k, :3] @ n))
+
+
+def _slide_push(joint: dict[str, Any], closed_q: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Where to push a drawer shut: the handle's front face, the closing direction ``d``
+    (unit, world) and the travel."""
+    d = _slide_dir(joint, closed_q)
+    return _part_face(joint, -d), d, abs(float(closed_q - joint["qpos"]))
 
 
 PUSH_PITCH = 0.6  # rad
@@ -909,9 +918,8 @@ def open_slide(fixture: str, joint_name: str, open_q: float) -> list[Phase]:
 
     def enter(priv, mem):
         j = joint(priv)
-        # the pull direction is where the handle goes: along the axis, towards open_q
-        point, d_close, _ = _slide_push(j, j["qpos"] + (1.0 if open_q < j["qpos"] else -1.0))
-        d = -d_close  # the handle's front face looks along the pull
+        d = _slide_dir(j, open_q)  # the pull: where the handle goes
+        point = _part_face(j, d)  # the handle's front face
         # closing axis along the pull; pitching the hand back by 90 degrees turns it vertical
         yaw = math.atan2(d[1], d[0])
         mem["pull"] = {"grasp": point - d * 0.012, "d": d, "travel": abs(open_q - j["qpos"]),

@@ -36,8 +36,13 @@ class EpisodeResult:
     wall_s: float
 
 
-def make_env(suite_name: str, task_id: int):
-    """A LIBERO env without renderers (cheap stepping), plus the task and its init states."""
+def make_env(suite_name: str, task_id: int, hard_reset: bool = True):
+    """A LIBERO env without renderers (cheap stepping), plus the task and its init states.
+
+    ``hard_reset=False`` is what the harness specs use: the sim is not rebuilt on reset, so
+    state such as the gripper's command carries over from the previous episode (an episode
+    that ended with the gripper closed starts its settle steps with the fingers closing).
+    Marginal grasps come out differently, so use it to reproduce a harness run."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from libero.libero import benchmark, get_libero_path
     from libero.libero.envs.env_wrapper import ControlEnv
@@ -51,7 +56,8 @@ def make_env(suite_name: str, task_id: int):
     task = suite.get_task(task_id)
     bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
     env = ControlEnv(bddl_file_name=bddl, has_renderer=False, has_offscreen_renderer=False,
-                     use_camera_obs=False, camera_names=[], camera_heights=64, camera_widths=64)
+                     use_camera_obs=False, camera_names=[], camera_heights=64, camera_widths=64,
+                     hard_reset=hard_reset)
     env.seed(SEED)
     return env, task, suite.get_task_init_states(task_id)
 
