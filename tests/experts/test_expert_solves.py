@@ -1,7 +1,10 @@
 """The expert solves real episodes and finishes the motion after the goal fires."""
 
-from wamcore.experts.policy import make_expert_policy
-from wamcore.experts.rollout import run_episode
+from contextlib import contextmanager
+
+from wamcore.experts.policy import ScriptedExpert, make_expert_policy
+from wamcore.experts.privileged import extract
+from wamcore.experts.rollout import make_env, run_episode
 
 
 def _check(r):
@@ -21,62 +24,51 @@ def test_solves_libero_spatial_episode(spatial_env):
     _check(run_episode(env, make_expert_policy(), "libero_spatial", 0, task.language, init[0], 0))
 
 
-def test_turns_on_the_stove():
-    # libero_goal 7 "turn on the stove": grasp the knob's handle, twist it past 0.5 rad.
-    from wamcore.experts.privileged import extract
-    from wamcore.experts.rollout import make_env
-
-    env, task, init = make_env("libero_goal", 7)
+@contextmanager
+def _task_env(suite, task_id):
+    env, task, init = make_env(suite, task_id)
     try:
-        r = run_episode(env, make_expert_policy(), "libero_goal", 7, task.language, init[0], 0)
-        _check(r)
-        knob = [j for j in extract(env)["bodies"]["flat_stove_1"]["joints"] if j["type"] == "hinge"][0]
-        assert knob["qpos"] >= 0.5
+        yield env, task, init
     finally:
         env.close()
+
+
+def _solve(env, task, init, suite, task_id, policy=None, **kw):
+    return run_episode(env, policy or make_expert_policy(), suite, task_id, task.language, init[0], 0, **kw)
+
+
+def test_turns_on_the_stove():
+    # libero_goal 7 "turn on the stove": grasp the knob's handle, twist it past 0.5 rad.
+    with _task_env("libero_goal", 7) as (env, task, init):
+        _check(_solve(env, task, init, "libero_goal", 7))
+        knob = [j for j in extract(env)["bodies"]["flat_stove_1"]["joints"] if j["type"] == "hinge"][0]
+        assert knob["qpos"] >= 0.5
 
 
 def test_puts_the_bowl_in_the_drawer_and_pushes_it_shut():
     # libero_10 3: "put the black bowl in the bottom drawer of the cabinet and close it"
-    from wamcore.experts.rollout import make_env
+    with _task_env("libero_10", 3) as (env, task, init):
+        _check(_solve(env, task, init, "libero_10", 3))
 
-    env, task, init = make_env("libero_10", 3)
-    try:
-        _check(run_episode(env, make_expert_policy(), "libero_10", 3, task.language, init[0], 0))
-    finally:
-        env.close()
+
+def test_pulls_the_middle_drawer_open():
+    # libero_goal 0 "open the middle drawer of the cabinet": a face-on grasp of the handle
+    with _task_env("libero_goal", 0) as (env, task, init):
+        _check(_solve(env, task, init, "libero_goal", 0))
 
 
 def test_swings_the_microwave_door_shut():
     # libero_10 9 puts a mug in the microwave first (refused: under a roof); here the goal is
     # only LIBERO's (close microwave_1): the door hinge must end inside its close range.
-    from wamcore.experts.policy import ScriptedExpert
-    from wamcore.experts.privileged import extract
-    from wamcore.experts.rollout import make_env
-
     class CloseOnly(ScriptedExpert):
         def predict(self, obs):
             for p in obs.privileged:
                 p["goal"] = [["close", "microwave_1"]]
             return super().predict(obs)
 
-    env, task, init = make_env("libero_10", 9)
-    try:
+    with _task_env("libero_10", 9) as (env, task, init):
         pol = CloseOnly()
-        run_episode(env, pol, "libero_10", 9, task.language, init[0], 0, max_steps=200)
+        _solve(env, task, init, "libero_10", 9, pol, max_steps=200)
         assert pol.status("libero_10/9/0")["status"] == "done"
         door = extract(env)["bodies"]["microwave_1"]["joints"][0]
         assert door["qpos"] > -0.005  # LIBERO's Close: above the lower end of close_ranges
-    finally:
-        env.close()
-
-
-def test_pulls_the_middle_drawer_open():
-    # libero_goal 0 "open the middle drawer of the cabinet": a face-on grasp of the handle
-    from wamcore.experts.rollout import make_env
-
-    env, task, init = make_env("libero_goal", 0)
-    try:
-        _check(run_episode(env, make_expert_policy(), "libero_goal", 0, task.language, init[0], 0))
-    finally:
-        env.close()

@@ -544,6 +544,21 @@ def _path_top(priv: dict[str, Any], exclude: str, a: np.ndarray, b: np.ndarray, 
     return float(top)
 
 
+def _rise(priv: dict[str, Any], toward: np.ndarray, min_z: float = -np.inf) -> tuple[np.ndarray, float]:
+    """Straight up from where the hand is, to 8 cm over everything between it and ``toward``
+    (and at least ``min_z``), so the move that follows does not sweep the scene."""
+    eef = np.asarray(priv["eef_pos"])
+    z = max(float(eef[2]), _path_top(priv, "", eef[:2], np.asarray(toward)[:2], 0.06) + 0.08, min_z)
+    return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+
+
+def _retreat_target(priv: dict[str, Any], mem: dict[str, Any], offset: np.ndarray) -> np.ndarray:
+    """Where the hand backs off to after letting go: fixed on entry, ``offset`` from there."""
+    if "retreat" not in mem:
+        mem["retreat"] = np.asarray(priv["eef_pos"]) + offset
+    return mem["retreat"]
+
+
 def pick_place(obj: str, pred: str, target: str, slot: np.ndarray | None = None) -> list[Phase]:
     """Approach above, descend, grasp, lift, carry, lower, release, retreat."""
 
@@ -570,11 +585,7 @@ def pick_place(obj: str, pred: str, target: str, slot: np.ndarray | None = None)
         return _short_of_reach(priv, np.array([xy[0], xy[1], z])), g["yaw"]
 
     def rise(priv, mem):
-        # Lift straight up first when low, so the move does not sweep the scene.
-        eef = np.asarray(priv["eef_pos"])
-        g = mem["grasp"]
-        z = max(float(eef[2]), _path_top(priv, "", eef[:2], g["xy"], 0.06) + 0.08, _box(priv, obj).top + 0.08)
-        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+        return _rise(priv, mem["grasp"]["xy"], _box(priv, obj).top + 0.08)
 
     def descend(priv, mem):
         g = mem["grasp"]
@@ -645,10 +656,7 @@ def pick_place(obj: str, pred: str, target: str, slot: np.ndarray | None = None)
         return np.array([t[0], t[1], t[2] + 0.03]), mem["yaw_hold"]
 
     def retreat(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        if "retreat" not in mem:
-            mem["retreat"] = np.array([eef[0], eef[1], eef[2] + 0.10])
-        return mem["retreat"], mem["yaw_hold"]
+        return _retreat_target(priv, mem, np.array([0.0, 0.0, 0.10])), mem["yaw_hold"]
 
     return [
         Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
@@ -790,10 +798,7 @@ def turn_knob(fixture: str, goal_qpos: float, lo: float, hi: float, on: bool = T
         mem["twist_sign"] = 1.0 if float(joint["axis"][2]) >= 0 else -1.0
 
     def rise(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        g = mem["grasp"]
-        z = max(float(eef[2]), _path_top(priv, "", eef[:2], g["xy"], 0.06) + 0.08, g["z"] + 0.08)
-        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+        return _rise(priv, mem["grasp"]["xy"], mem["grasp"]["z"] + 0.08)
 
     def above(priv, mem):
         g = mem["grasp"]
@@ -817,10 +822,7 @@ def turn_knob(fixture: str, goal_qpos: float, lo: float, hi: float, on: bool = T
         return None if (q >= lo if on else q < hi) else "regrasp"
 
     def retreat(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        if "retreat" not in mem:
-            mem["retreat"] = np.array([eef[0], eef[1], eef[2] + 0.10])
-        return mem["retreat"], mem["twist_yaw"]
+        return _retreat_target(priv, mem, np.array([0.0, 0.0, 0.10])), mem["twist_yaw"]
 
     return [
         Phase("rise", OPEN, rise, tol=0.02, on_enter=enter_approach),
@@ -926,10 +928,7 @@ def open_slide(fixture: str, joint_name: str, open_q: float) -> list[Phase]:
                        "rot": _hand_mat(yaw, -math.pi / 2, d)}
 
     def rise(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        p = mem["pull"]
-        z = max(float(eef[2]), _path_top(priv, "", eef[:2], p["grasp"][:2], 0.06) + 0.08)
-        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+        return _rise(priv, mem["pull"]["grasp"])
 
     def front(priv, mem):
         p = mem["pull"]
@@ -949,10 +948,7 @@ def open_slide(fixture: str, joint_name: str, open_q: float) -> list[Phase]:
         return None if ok else "replan"
 
     def back(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        if "back" not in mem:
-            mem["back"] = eef + mem["pull"]["d"] * 0.08 + np.array([0.0, 0.0, 0.05])
-        return mem["back"], mem["pull"]["rot"]
+        return _retreat_target(priv, mem, mem["pull"]["d"] * 0.08 + np.array([0.0, 0.0, 0.05])), mem["pull"]["rot"]
 
     def home(priv, mem):
         base = np.asarray(priv.get("robot_base_pos", np.array([-0.66, 0.0, 0.912])))
@@ -1028,10 +1024,7 @@ def close_hinge(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
         mem["push"] = {"start": start, "rot": orient(n, priv)}
 
     def rise(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        p = mem["push"]
-        z = max(float(eef[2]), _path_top(priv, "", eef[:2], p["start"][:2], 0.06) + 0.08)
-        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+        return _rise(priv, mem["push"]["start"])
 
     def above(priv, mem):
         z = max(mem["push"]["start"][2] + 0.10, _box(priv, fixture).top + 0.05)
@@ -1055,11 +1048,8 @@ def close_hinge(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
         return None if abs(q - closed_q) < 0.01 or mem.get("_replans", 0) >= 2 else "replan"
 
     def back(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        if "back" not in mem:
-            _, n = _door_push_pose(mem["door"], float(joint(priv)["qpos"]))
-            mem["back"] = np.array([eef[0] - 0.06 * n[0], eef[1] - 0.06 * n[1], eef[2] + 0.08])
-        return mem["back"], _yaw_of(np.asarray(priv["eef_mat"]))
+        _, n = _door_push_pose(mem["door"], float(joint(priv)["qpos"]))
+        return _retreat_target(priv, mem, np.array([-0.06 * n[0], -0.06 * n[1], 0.08])), _yaw_of(np.asarray(priv["eef_mat"]))
 
     return [
         Phase("rise", CLOSE, rise, tol=0.02, on_enter=enter),
@@ -1087,10 +1077,7 @@ def close_slide(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
                        "yaw": _hand_mat(yaw, PUSH_PITCH, d)}
 
     def rise(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        p = mem["push"]
-        z = max(float(eef[2]), _path_top(priv, "", eef[:2], p["start"][:2], 0.06) + 0.08)
-        return np.array([eef[0], eef[1], z]), _yaw_of(np.asarray(priv["eef_mat"]))
+        return _rise(priv, mem["push"]["start"])
 
     def above(priv, mem):
         p = mem["push"]
@@ -1110,10 +1097,7 @@ def close_slide(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
         return None if abs(q - closed_q) < 0.01 or mem.get("_replans", 0) >= 2 else "replan"
 
     def back(priv, mem):
-        eef = np.asarray(priv["eef_pos"])
-        if "back" not in mem:
-            mem["back"] = eef - mem["push"]["d"] * 0.05 + np.array([0.0, 0.0, 0.08])
-        return mem["back"], mem["push"]["yaw"]
+        return _retreat_target(priv, mem, np.array([0.0, 0.0, 0.08]) - mem["push"]["d"] * 0.05), mem["push"]["yaw"]
 
     return [
         Phase("rise", CLOSE, rise, tol=0.02, on_enter=enter),
