@@ -245,6 +245,11 @@ APPROACH_SHORT = 0.025  # m: far approaches stop this much short (see _short_of_
 MIN_REACH = 0.33  # closer in, the wrist cannot point down at table height
 
 
+def _world_half(obbs: np.ndarray) -> np.ndarray:
+    """World-axis half extents (n, 3) of oriented boxes (n, 15)."""
+    return np.einsum("nij,nj->ni", np.abs(obbs[:, 3:12].reshape(-1, 3, 3)), obbs[:, 12:])
+
+
 def _as_obbs(boxes: np.ndarray) -> np.ndarray:
     """Oriented boxes (n, 15): centre, rotation row-major, half extents; axis-aligned rows
     (n, 6: lo xyz, hi xyz) are converted."""
@@ -448,8 +453,7 @@ def _handle_grasp(priv: dict[str, Any], obj: str) -> tuple[np.ndarray, float, fl
     probe = np.array([[c[0], c[1], box.top - 0.03]])
     if float(_obb_distance(obbs, probe).min()) > 0.0:
         return None  # open on top: a rim grasp
-    rot = obbs[:, 3:12].reshape(-1, 3, 3)
-    world_half = np.einsum("nij,nj->ni", np.abs(rot), obbs[:, 12:])
+    world_half = _world_half(obbs)
     dist = np.linalg.norm(obbs[:, :2] - np.asarray(b["pos"])[:2], axis=1)
     ok = (world_half[:, :2].min(axis=1) < 0.01) & (world_half[:, 2] > 0.02) & (dist > 0.05)
     if not ok.any():
@@ -683,23 +687,15 @@ def plan_task(goal: list[list[str]], priv: dict[str, Any]) -> list[tuple[str, li
         pred = g[0].lower()
         if pred not in SUPPORTED_PREDICATES:
             raise UnsupportedTask(f"goal predicate ({' '.join(g)}) has no scripted skill")
-        if pred in ("turnon", "turnoff"):
+        if pred in ("turnon", "turnoff", "open", "close"):
             try:
-                turning.append((f"{pred}({g[1]})", turn_knob(g[1], *_knob_goal(priv, g), on=pred == "turnon")))
-            except UnsupportedTask as exc:
-                raise UnsupportedTask(f"({' '.join(g)}): {exc}") from None
-            continue
-        if pred == "open":
-            try:
-                opening.append((f"open({g[1]})", open_slide(*_slide_of(priv, g[1], "open_ranges"))))
-            except UnsupportedTask as exc:
-                raise UnsupportedTask(f"({' '.join(g)}): {exc}") from None
-            continue
-        if pred == "close":
-            try:
-                if g[1] in priv["bodies"]:  # a door on a fixture (the microwave)
+                if pred in ("turnon", "turnoff"):
+                    turning.append((f"{pred}({g[1]})", turn_knob(g[1], *_knob_goal(priv, g), on=pred == "turnon")))
+                elif pred == "open":
+                    opening.append((f"open({g[1]})", open_slide(*_slide_of(priv, g[1], "open_ranges"))))
+                elif g[1] in priv["bodies"]:  # close a door on a fixture (the microwave)
                     closing.append((f"close({g[1]})", close_hinge(*_hinge_of(priv, g[1]))))
-                else:  # a region: the drawer behind it
+                else:  # close a region: the drawer behind it
                     closing.append((f"close({g[1]})", close_slide(*_slide_of(priv, g[1]))))
             except UnsupportedTask as exc:
                 raise UnsupportedTask(f"({' '.join(g)}): {exc}") from None
@@ -772,7 +768,7 @@ def _knob_grasp(joint: dict[str, Any]) -> tuple[np.ndarray, float, float]:
     place), the yaw closing across the handle's narrow side, and the height 1.5 cm below its top."""
     obbs = _as_obbs(joint["part_obbs"])
     rot = obbs[:, 3:12].reshape(-1, 3, 3)
-    world_half = np.einsum("nij,nj->ni", np.abs(rot), obbs[:, 12:])
+    world_half = _world_half(obbs)
     tops = obbs[:, 2] + world_half[:, 2]
     handle = int(np.argmax(tops))
     # the handle's horizontal axes; the fingers close along the shorter one
@@ -844,8 +840,7 @@ def _region_roofed(priv: dict[str, Any], region: str) -> bool:
     if body is None or "geom_obbs" not in body:
         return False
     obbs = _as_obbs(body["geom_obbs"])
-    rot = obbs[:, 3:12].reshape(-1, 3, 3)
-    world_half = np.einsum("nij,nj->ni", np.abs(rot), obbs[:, 12:])
+    world_half = _world_half(obbs)
     half = np.abs(np.asarray(s["mat"])) @ np.asarray(s["size"], dtype=np.float64)
     c = np.asarray(s["pos"], dtype=np.float64)
     over = np.all(np.abs(obbs[:, :2] - c[:2]) <= world_half[:, :2], axis=1)
@@ -883,6 +878,10 @@ def _slide_of(priv: dict[str, Any], region: str, key: str = "close_ranges") -> t
     return fixture, names[0], float(np.clip(goal, j["range"][0], j["range"][1]))
 
 
+def _joint_named(priv: dict[str, Any], fixture: str, name: str) -> dict[str, Any]:
+    return next(j for j in priv["bodies"][fixture]["joints"] if j["name"] == name)
+
+
 def _slide_dir(joint: dict[str, Any], target_q: float) -> np.ndarray:
     """World direction (unit) in which a slide's part moves on the way to ``target_q``."""
     d = np.asarray(joint["axis"], dtype=np.float64) * np.sign(target_q - joint["qpos"] or 1.0)
@@ -916,7 +915,7 @@ def open_slide(fixture: str, joint_name: str, open_q: float) -> list[Phase]:
     along the slide to ``open_q``, let go, back off."""
 
     def joint(priv):
-        return {j["name"]: j for j in priv["bodies"][fixture]["joints"]}[joint_name]
+        return _joint_named(priv, fixture, joint_name)
 
     def enter(priv, mem):
         j = joint(priv)
@@ -1012,7 +1011,7 @@ def close_hinge(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
     that keeps aiming 0.4 rad ahead of the measured angle, back off, up."""
 
     def joint(priv):
-        return {j["name"]: j for j in priv["bodies"][fixture]["joints"]}[joint_name]
+        return _joint_named(priv, fixture, joint_name)
 
     def orient(n, priv):
         # gripper down, thin side leading (a pitched hand here twists the wrist to its limit)
@@ -1066,7 +1065,7 @@ def close_slide(fixture: str, joint_name: str, closed_q: float) -> list[Phase]:
     the slide until the drawer stops at its limit, then back off and up."""
 
     def joint(priv):
-        return {j["name"]: j for j in priv["bodies"][fixture]["joints"]}[joint_name]
+        return _joint_named(priv, fixture, joint_name)
 
     def enter(priv, mem):
         point, d, travel = _slide_push(joint(priv), closed_q)
