@@ -35,7 +35,18 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers of the worker rows")
     ap.add_argument("--backbone", default="qwen3vl")
     ap.add_argument("--stages", default="stage1,stage2")
+    ap.add_argument("--allocator", choices=["keep", "default"], default="keep",
+                    help="keep: glibc keeps freed buffers (what train() sets on CPU); default: glibc's "
+                         "own thresholds (the 'before' of wamcore.train.allocator)")
     args = ap.parse_args()
+    if args.allocator == "keep":
+        from wamcore.train.allocator import keep_freed_memory
+
+        print("allocator:", keep_freed_memory())
+    else:  # train() would set it: keep the default for the whole benchmark
+        import wamcore.train.allocator as alloc
+
+        alloc._done = {"applied": False, "reason": "--allocator default"}
 
     import torch
 

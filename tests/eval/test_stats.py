@@ -10,7 +10,7 @@ from scipy.stats import binomtest
 from wamcore.cli.main import main
 from wamcore.eval.results import ResultsError, atomic_write_text
 from wamcore.eval.spec import EvalSpec, SuiteSpec
-from wamcore.eval.stats import compare_folders, mcnemar_exact
+from wamcore.eval.stats import compare_folders, compare_table, mcnemar_exact
 
 
 def _p_fractions(b, c):
@@ -126,6 +126,22 @@ def test_compare_different_specs_names_fields(tmp_path):
     _write_folder(tmp_path / "b", s2, {("libero_object", 0, 0): True})
     with pytest.raises(ResultsError, match=r"\['seed', 'suites\[0\]\.max_steps'\]"):
         compare_folders(tmp_path / "a", tmp_path / "b")
+
+
+def test_compare_pairs_folders_that_differ_only_in_rendering(tmp_path):
+    """render_cameras changes what is rendered, not what is simulated: such folders pair, and the
+    result says which field differed; any other difference with it is still an error."""
+    s1 = EvalSpec(suites=(SuiteSpec(name="libero_object", max_steps=10),), trials_per_task=1)
+    s2 = s1.model_copy(update={"render_cameras": False})
+    keys = {("libero_object", t, 0): t % 2 == 0 for t in range(10)}
+    _write_folder(tmp_path / "a", s1, keys)
+    _write_folder(tmp_path / "b", s2, keys)
+    res = compare_folders(tmp_path / "a", tmp_path / "b")
+    assert res["ignored_spec_differences"] == ["render_cameras"] and res["pooled"]["episodes"] == 10
+    assert "render_cameras" in compare_table(res)
+    _write_folder(tmp_path / "c", s2.model_copy(update={"seed": 0}), keys)
+    with pytest.raises(ResultsError, match=r"differing fields: \['seed'\]"):
+        compare_folders(tmp_path / "a", tmp_path / "c")
 
 
 def _one_task_folders(tmp_path, keys_a, keys_b, trials=3):

@@ -363,9 +363,28 @@ def test_recipe_trains_both_stages_from_a_recording_and_resumes(recording, tmp_p
     lines = (out / "train" / "stage2" / "metrics.jsonl").read_text().splitlines()
     run_recipe(out, size, steps=("stage1", "stage2"), progress=False)
     assert (out / "train" / "stage2" / "metrics.jsonl").read_text().splitlines() == lines
+    # the ablation stopped at a checkpoint step: the same run's prefix, then continued to the end
+    with pytest.raises(ValueError, match="stage2_stop_at=3"):
+        run_recipe(out, size, steps=("stage2",), ablate_subgoal=True, progress=False, stage2_stop_at=3)
+    run_recipe(out, size, steps=("stage2",), ablate_subgoal=True, progress=False, stage2_stop_at=2)
+    assert [p.name for p in checkpoints(out / "train_no_subgoal" / "stage2")] == ["step-00000002"]
+    run_recipe(out, size, steps=("stage2",), ablate_subgoal=True, progress=False, stage2_stop_at=2)  # nothing more
+    assert [p.name for p in checkpoints(out / "train_no_subgoal" / "stage2")] == ["step-00000002"]
     run_recipe(out, size, steps=("stage2",), ablate_subgoal=True, progress=False)
     abl = checkpoints(out / "train_no_subgoal" / "stage2")[-1]
+    assert abl.name == f"step-{size.stage2_steps:08d}"
     assert json.loads((abl / "config.json").read_text())["policy"]["condition_on_subgoal"] is False
+    # rung 3 on the trained checkpoint, through the CLI: every 5th frame of the held-out pair
+    from wamcore.cli.main import main
+
+    report = tmp_path / "open_loop.json"
+    assert main(["learn", "open-loop", str(ckpts[-1]), "--dataset", str(out / "dataset"), "--episodes", "val",
+                 "--val-episodes", "2", "--every", "5", "--json-out", str(report), "--no-progress"]) == 0
+    got = json.loads(report.read_text())
+    ds = LeRobotDataset(out / "dataset")
+    assert got["episodes"] == [2, 3]
+    assert got["frames"] == sum(-(-ds.episode_length(e) // 5) for e in (2, 3))
+    assert len(got["mse_policy"]) == 7 and all(np.isfinite(got["mse_policy"])) and got["ratio"]["all"] > 0
 
 
 def test_learn_cli_names_the_bad_field(tmp_path, capsys):
@@ -383,3 +402,76 @@ def test_learn_cli_names_the_bad_field(tmp_path, capsys):
     plain = build_synthetic_dataset(tmp_path / "plain", lengths=(12,), image_size=16, fps=20)
     assert main(["learn", "check-placements", str(plain)]) == 2
     assert "no placement metadata" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- open-loop action error (rung 3)
+
+
+class _ConstantPolicy:
+    def __init__(self, action):
+        self.action = np.asarray(action, np.float32)
+
+    def predict(self, obs):
+        return np.broadcast_to(self.action, (obs.batch_size, 8, 7)).copy()
+
+
+@settings(max_examples=6, deadline=None)
+@given(every=st.integers(1, 7), actions=st.integers(1, 8))
+def test_open_loop_error_is_zero_for_the_recorded_actions_and_one_for_the_mean(recording, every, actions):
+    """The replay of each episode's own actions scores 0 (and agrees on every gripper sign); the
+    mean action scores ratio 1; the counts cover exactly the selected frames inside the episodes."""
+    from wamcore.eval.open_loop import open_loop_error
+
+    ds = LeRobotDataset(recording[0])
+    mean = ds.column("action").mean(0)
+    own = open_loop_error(ReplayPolicy(recording[0], "first", horizon=8), ds, [0, 1], mean_action=mean,
+                          actions=actions, every=every)
+    assert own["mse_policy"] == [0.0] * 7 and own["ratio"]["all"] == 0.0
+    assert own["gripper_sign_agreement"]["policy"] == 1.0
+    lengths = [ds.episode_length(e) for e in (0, 1)]
+    assert own["frames"] == sum(-(-n // every) for n in lengths)
+    assert own["actions_compared"] == sum(min(actions, n - t) for n in lengths for t in range(0, n, every))
+    base = open_loop_error(_ConstantPolicy(mean), ds, [0, 1, 2, 3], mean_action=mean, actions=actions, every=every)
+    assert base["ratio"]["all"] == pytest.approx(1.0) and base["mse_policy"] == base["mse_mean_action"]
+    other = open_loop_error(ReplayPolicy(recording[0], "first", horizon=8), ds, [2, 3], mean_action=mean,
+                            actions=actions, every=every)
+    assert other["ratio"]["all"] > 0  # episode 2 replays episode 0's actions: not its own
+
+
+def test_open_loop_error_names_a_bad_policy_output(recording):
+    from wamcore.eval.open_loop import open_loop_error
+
+    ds = LeRobotDataset(recording[0])
+
+    class Short(_ConstantPolicy):
+        def predict(self, obs):
+            return np.zeros((obs.batch_size, 2, 7), np.float32)
+
+    with pytest.raises(ValueError, match=r"expected \(\d+, >= 8, 7\)"):
+        open_loop_error(Short(np.zeros(7)), ds, [0], mean_action=np.zeros(7))
+    with pytest.raises(ValueError, match="mean_action has shape"):
+        open_loop_error(Short(np.zeros(7)), ds, [0], mean_action=np.zeros(6))
+
+
+def test_success_vs_steps_counts_each_checkpoint_and_baseline(tmp_path):
+    from wamcore.train.recipe import plot_success_vs_steps
+
+    def folder(path, outcomes):
+        path.mkdir(parents=True)
+        path.joinpath("results.jsonl").write_text("".join(
+            json.dumps({"suite": s, "task": 0, "episode": i, "success": ok, "steps": 1, "error": None}) + "\n"
+            for s, oks in outcomes.items() for i, ok in enumerate(oks)))
+
+    folder(tmp_path / "eval" / "subgoal" / "step-00001000", {"libero_object": [1, 0, 0, 0], "libero_object_swap": [0, 0]})
+    folder(tmp_path / "eval" / "subgoal" / "step-00003000", {"libero_object": [1, 1, 1, 0], "libero_object_swap": [1, 0]})
+    folder(tmp_path / "eval" / "no_subgoal" / "step-00003000", {"libero_object": [1, 1, 0, 0]})
+    folder(tmp_path / "eval" / "replay_first", {"libero_object": [1, 1, 1, 0], "libero_object_swap": [0, 0]})
+    with pytest.raises(RuntimeError, match="no evaluated checkpoint"):
+        plot_success_vs_steps(tmp_path / "elsewhere")
+    got = plot_success_vs_steps(tmp_path)
+    data = json.loads((tmp_path / "success_vs_steps.json").read_text())
+    assert [(p["step"], p["successes"], p["episodes"]) for p in data["points"]["subgoal/libero_object"]] == \
+        [(1000, 1, 4), (3000, 3, 4)]
+    assert data["points"]["no_subgoal/libero_object"][0]["success_rate"] == 0.5
+    assert data["baselines"] == {"replay_first/libero_object": 0.75, "replay_first/libero_object_swap": 0.0}
+    assert (tmp_path / "success_vs_steps.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and got["png"]

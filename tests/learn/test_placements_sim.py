@@ -112,3 +112,24 @@ def test_recording_keeps_placements_and_passes_the_heldout_check(wide, tmp_path)
                    options=RecordOptions(keep_failures=True), progress=False)
     bad = check_heldout(official_rec)
     assert not bad["ok"] and "libero_object/0/0" in {h["eval_key"] for h in bad["coincidences"]}
+
+
+def test_rendering_changes_no_simulated_outcome(tmp_path):
+    """The same actions with and without camera rendering end in bitwise the same MuJoCo state,
+    which is why compare pairs folders that differ only in render_cameras."""
+    from wamcore.eval.policies import ZeroPolicy
+    from wamcore.eval.stats import compare_folders
+
+    class Wiggle(ZeroPolicy):  # moves the arm, so a physics difference would show
+        def predict(self, obs):
+            out = super().predict(obs)
+            out[..., 0] = 0.5 * np.sin(obs.steps[:, None] + np.arange(self.horizon))
+            out[..., 6] = np.where(obs.steps[:, None] % 16 < 8, -1.0, 1.0)
+            return out
+
+    spec = _spec(2, placements=None, max_steps=24)
+    run_eval(Wiggle(), spec, tmp_path / "off", workers=1, progress=False)
+    run_eval(Wiggle(), spec.model_copy(update={"render_cameras": True}), tmp_path / "on", workers=1, progress=False)
+    rows = {d: [json.loads(x) for x in (tmp_path / d / "results.jsonl").read_text().splitlines()] for d in ("on", "off")}
+    assert [r["state_sha256"] for r in rows["on"]] == [r["state_sha256"] for r in rows["off"]]
+    assert compare_folders(tmp_path / "on", tmp_path / "off")["ignored_spec_differences"] == ["render_cameras"]

@@ -13,10 +13,12 @@ def register(sub) -> None:
     r.add_argument("--out", required=True, help="recipe folder (dataset, frame cache, checkpoints, eval results)")
     r.add_argument("--size", default="cpu",
                    help="cpu (the recipe), ci (every step, tiny) or a JSON/YAML file of RecipeSize fields")
-    r.add_argument("--steps", nargs="+", help="some of: record check stage1 stage2 eval baseline")
+    r.add_argument("--steps", nargs="+", help="some of: record check stage1 stage2 eval baseline plot")
     r.add_argument("--backbone", default="qwen3vl", help="adapter of the cpu preset (default qwen3vl)")
     r.add_argument("--ablate-subgoal", action="store_true",
                    help="the subgoal ablation: the expert reads h_t alone (own stage-2 folder, same data and seed)")
+    r.add_argument("--stage2-stop-at", type=int, default=None, metavar="STEP",
+                   help="end stage 2 at this checkpoint step, same config and schedule (rerun without it to go on)")
     r.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"])
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=run)
@@ -27,6 +29,19 @@ def register(sub) -> None:
     c.add_argument("--tol", type=float, default=None, help="coincidence distance in metres (default 0.01)")
     c.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"])
     c.set_defaults(func=check)
+    o = own.add_parser("open-loop", help="open-loop action error of a policy on recorded frames (ladder rung 3)")
+    o.add_argument("policy", help="a stage-2 checkpoint folder or a deploy export")
+    o.add_argument("--dataset", required=True, help="a recording (wamcore record / learn run)")
+    o.add_argument("--episodes", default="all",
+                   help="'all', 'train' / 'val' (the split of --val-episodes, as training made it) or a "
+                        "comma-separated list of episode indices")
+    o.add_argument("--val-episodes", type=int, default=0, help="data.val_episodes of the training run")
+    o.add_argument("--actions", type=int, default=8, help="actions compared per frame (the executed part of a chunk)")
+    o.add_argument("--every", type=int, default=4, help="compare at every n-th frame")
+    o.add_argument("--seed", type=int, default=0, help="noise seed of the policy's chunks")
+    o.add_argument("--json-out", help="write the result here (atomically) as well as to stdout")
+    o.add_argument("--no-progress", action="store_true")
+    o.set_defaults(func=open_loop)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -39,7 +54,7 @@ def run(args) -> int:
     try:
         result = run_recipe(args.out, args.size, backbone=args.backbone, steps=tuple(args.steps or STEPS),
                             ablate_subgoal=args.ablate_subgoal, mujoco_gl=args.mujoco_gl,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, stage2_stop_at=args.stage2_stop_at)
     except WamcoreError:
         raise
     except (ValueError, ValidationError, OSError, RuntimeError) as exc:  # a size, step or folder it cannot use
@@ -61,3 +76,47 @@ def check(args) -> int:
         raise UsageError(str(exc)) from exc
     print(json.dumps(verdict, indent=2))
     return 0 if verdict["ok"] else 1  # 1: coincidences found (the verdict says which)
+
+
+def _episodes(arg: str, n: int, val: int) -> list[int]:
+    from wamcore.errors import UsageError
+
+    if val < 0 or val >= n:
+        raise UsageError(f"--val-episodes {val}: the dataset has {n} episodes")
+    if arg == "all":
+        return list(range(n))
+    if arg == "train":
+        return list(range(n - val))
+    if arg == "val":
+        if not val:
+            raise UsageError("--episodes val needs --val-episodes > 0")
+        return list(range(n - val, n))
+    try:
+        eps = [int(x) for x in arg.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--episodes {arg!r}: expected all, train, val or indices like 0,3,5") from None
+    bad = [e for e in eps if not 0 <= e < n]
+    if bad or not eps:
+        raise UsageError(f"--episodes {arg!r}: indices must lie in 0..{n - 1}")
+    return eps
+
+
+def open_loop(args) -> int:
+    from wamcore.data.lerobot import LeRobotDataset
+    from wamcore.eval.open_loop import open_loop_error
+    from wamcore.io import atomic_write_json
+    from wamcore.policy.runtime import load_policy
+
+    ds = LeRobotDataset(args.dataset)
+    episodes = _episodes(args.episodes, ds.num_episodes, args.val_episodes)
+    policy = load_policy(args.policy, seed=args.seed)
+    obs = policy.observation
+    result = open_loop_error(policy, ds, episodes, mean_action=policy.normalizer.stats[obs.action_key].mean,
+                             actions=args.actions, every=args.every, views=obs.views,
+                             state_key=obs.state_key or "observation.state", action_key=obs.action_key,
+                             progress=not args.no_progress)
+    result = {"policy": str(args.policy), "dataset": str(args.dataset), "selection": args.episodes, **result}
+    if args.json_out:
+        atomic_write_json(args.json_out, result)
+    print(json.dumps(result, indent=2))
+    return 0

@@ -50,6 +50,12 @@ def _listed(keys: list, limit: int = 20) -> str:
     return str(names) + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
 
 
+#: eval-spec fields that decide what is rendered, never what is simulated: rendering reads the
+#: MuJoCo state and writes none (tests/learn/test_placements_sim.py checks final-state digests),
+#: so a policy that reads no image may be evaluated without cameras and still pair
+OUTCOME_NEUTRAL_FIELDS = ("render_cameras",)
+
+
 def compare_folders(path_a: str | Path, path_b: str | Path, max_drop_pp: float = 2.0,
                     allow_incomplete: bool = False) -> dict[str, Any]:
     """Pair episodes by (suite, task, episode) and compare B against A (B's drop is checked).
@@ -64,6 +70,8 @@ def compare_folders(path_a: str | Path, path_b: str | Path, max_drop_pp: float =
 
     spec_a, spec_b = read_spec(path_a), read_spec(path_b)
     diff = spec_differences(spec_a.model_dump(mode="json"), spec_b.model_dump(mode="json"))
+    neutral = [d for d in diff if d in OUTCOME_NEUTRAL_FIELDS]
+    diff = [d for d in diff if d not in OUTCOME_NEUTRAL_FIELDS]
     if diff:
         raise ResultsError(f"{path_a} and {path_b} were evaluated with different eval specs; differing fields: {diff}")
     ra, rb = read_records(path_a), read_records(path_b)
@@ -112,6 +120,7 @@ def compare_folders(path_a: str | Path, path_b: str | Path, max_drop_pp: float =
         "expected_episodes": len(expected),
         "missing_keys": [key_str(k) for k in missing],
         "extra_keys": [key_str(k) for k in extra],
+        "ignored_spec_differences": neutral,
     }
 
 
@@ -137,6 +146,9 @@ def compare_table(result: dict[str, Any]) -> str:
     lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
     lines.append(f"A = {result['a']}\nB = {result['b']}\nretention criterion: B drops at most "
                  f"{result['max_drop_pp']:g} pp pooled -> {'holds' if result['retention_holds'] else 'fails'}")
+    if result.get("ignored_spec_differences"):
+        lines.append(f"the eval specs differ only in {result['ignored_spec_differences']}, which change what is "
+                     "rendered, not what is simulated")
     if incomplete_warning(result):
         lines.append(incomplete_warning(result))
     if result["errors_a"] or result["errors_b"]:

@@ -136,6 +136,10 @@ def load_training_policy(path: str | Path, device: str | torch.device = "cpu") -
 def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int = 0, fast: bool = True) -> LearnedPolicy:
     """A policy for evaluation from a stage-2 checkpoint or a deploy export folder."""
     path = Path(path)
+    if torch.device(device).type == "cpu":
+        from wamcore.train.allocator import keep_freed_memory
+
+        keep_freed_memory()  # speed only (see wamcore.train.allocator)
     if (path / "manifest.json").is_file():
         from wamcore.export.loader import load_export
 

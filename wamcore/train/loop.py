@@ -213,6 +213,10 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
                          f"{info.world_size} ranks")
     local_batch = spec.batch_size // info.world_size
     run_dir = Path(spec.output_dir)
+    if info.device.type == "cpu":
+        from wamcore.train.allocator import keep_freed_memory
+
+        keep_freed_memory()  # speed only: a CPU step stops page-faulting its buffers in
     torch.manual_seed(spec.seed)
     model = runner.build(run, spec).to(info.device)
     train_ds, _ = runner.datasets(run)

@@ -10,7 +10,10 @@ Steps (each resumes: rerunning with the same ``--out`` continues where it stoppe
 4. ``eval``: closed loop with ``wamcore eval``'s harness on the ``learn`` eval spec (both suites,
    all 50 official init states of each task), checkpoint by checkpoint for success-vs-steps;
 5. ``baseline``: open-loop replay of the demonstrations (nearest placement, and the first one),
-   on the same keys, for ``wamcore compare``.
+   on the same keys, for ``wamcore compare`` (without cameras: replay reads no image, and
+   rendering changes no simulated outcome);
+6. ``plot``: success against training steps (``success_vs_steps.png`` and ``.json``) from the
+   evaluated checkpoints.
 
 ``--ablate-subgoal`` trains the same recipe with ``condition_on_subgoal: false`` into its own
 folder (same seed, data and steps).
@@ -28,7 +31,7 @@ from pydantic import Field, PositiveInt
 from wamcore.io import atomic_write_json
 from wamcore.specs import StrictModel
 
-STEPS = ("record", "check", "stage1", "stage2", "eval", "baseline")
+STEPS = ("record", "check", "stage1", "stage2", "eval", "baseline", "plot")
 
 
 class RecipeSize(StrictModel):
@@ -57,6 +60,11 @@ class RecipeSize(StrictModel):
     sim_workers: PositiveInt = 2
     seed: int = 0
     eval_checkpoints: tuple[int, ...] = ()  # steps to evaluate besides the last (success vs steps)
+    #: init states per task for the checkpoints of ``eval_checkpoints`` (the first ones of the
+    #: official 50; the last checkpoint always gets all of them); None: all
+    curve_trials: PositiveInt | None = 10
+    #: frame rate of the last checkpoint's episode videos (a divisor of 20): only those frames render
+    video_fps: PositiveInt = 5
     #: overrides of the cpu policy preset (sections merge), e.g. {"expert": {"layers": 6}}
     policy: dict[str, Any] = Field(default_factory=dict)
 
@@ -133,8 +141,12 @@ def load_size(ref: str) -> RecipeSize:
 
 def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str = "qwen3vl",
                steps: tuple[str, ...] = STEPS, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
-               progress: bool = True) -> dict[str, Any]:
-    """Run the named recipe steps in order (each resumes); returns what each step reported."""
+               progress: bool = True, stage2_stop_at: int | None = None) -> dict[str, Any]:
+    """Run the named recipe steps in order (each resumes); returns what each step reported.
+
+    ``stage2_stop_at``: end stage 2 at that step (a checkpoint step) with the full run's config
+    and schedule, so the run is the same run's prefix (an ablation compared at a checkpoint);
+    a later call without it goes on to the end."""
     from wamcore.eval.record import record_dataset
     from wamcore.eval.runner import run_eval
     from wamcore.scripted import make_scripted_policy
@@ -177,7 +189,17 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     if "stage1" in steps:
         timed("stage1", lambda: train(run, Stage1Runner(), progress=progress).last_metrics)
     if "stage2" in steps:
-        timed(f"stage2_{tag}", lambda: train(run, Stage2Runner(), progress=progress).last_metrics)
+        def stage2():
+            stop = None
+            if stage2_stop_at is not None:
+                if stage2_stop_at % cfg.checkpoint_every or not 0 < stage2_stop_at <= cfg.stage2_steps:
+                    raise ValueError(f"stage2_stop_at={stage2_stop_at}: expected a multiple of checkpoint_every="
+                                     f"{cfg.checkpoint_every} in 1..{cfg.stage2_steps}")
+                done = checkpoints(Path(run.stage2.output_dir))
+                stop = max(0, stage2_stop_at - (int(done[-1].name.split("-")[1]) if done else 0))
+            return train(run, Stage2Runner(), progress=progress, stop_after=stop).last_metrics
+
+        timed(f"stage2_{tag}", stage2)
     spec = eval_spec(cfg)
     if "eval" in steps:
         from wamcore.policy.runtime import load_policy
@@ -186,12 +208,17 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
             if not found:
                 raise RuntimeError(f"{run.stage2.output_dir}: no stage-2 checkpoint to evaluate")
-            wanted = sorted(set(cfg.eval_checkpoints) & set(found)) + [max(found)]
+            # the last checkpoint first: it is the result; the curve's points follow
+            wanted = [max(found)] + sorted(set(cfg.eval_checkpoints) & set(found))
             rows = {}
             for step in dict.fromkeys(wanted):
                 folder = out / "eval" / tag / f"step-{step:08d}"
-                rows[step] = run_eval(load_policy(found[step]), spec, folder, workers=cfg.sim_workers,
-                                      video=step == max(found), progress=progress, mujoco_gl=mujoco_gl,
+                curve = step != max(found) and cfg.curve_trials is not None
+                use = spec.model_copy(update={"trials_per_task": min(cfg.curve_trials, spec.trials_per_task)}) \
+                    if curve else spec
+                rows[step] = run_eval(load_policy(found[step]), use, folder, workers=cfg.sim_workers,
+                                      video=step == max(found), video_fps=cfg.video_fps, progress=progress,
+                                      mujoco_gl=mujoco_gl,
                                       policy_info={"policy": str(found[step]), "name": run.policy.name})["pooled"]
             return rows
 
@@ -203,11 +230,69 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             rows = {}
             for mode in ("nearest", "first"):
                 policy = ReplayPolicy(out / "dataset", mode, horizon=spec.actions_per_chunk)
-                rows[mode] = run_eval(policy, spec, out / "eval" / f"replay_{mode}", workers=cfg.sim_workers,
+                blind = spec.model_copy(update={"render_cameras": False})
+                rows[mode] = run_eval(policy, blind, out / "eval" / f"replay_{mode}", workers=cfg.sim_workers,
                                       progress=progress, mujoco_gl=mujoco_gl,
                                       policy_info={"policy": f"replay:{out / 'dataset'}:{mode}",
                                                    "name": f"replay-{mode}"})["pooled"]
             return rows
 
         timed("baseline", baselines)
+    if "plot" in steps:
+        report["plot"] = plot_success_vs_steps(out)
     return {"out": str(out), "timings_s": timings, **report}
+
+
+def plot_success_vs_steps(out: str | Path) -> dict[str, Any]:
+    """Success rate per suite against the stage-2 step of every evaluated checkpoint (both arms
+    when the ablation was evaluated), with the replay baselines as horizontal lines; writes
+    ``success_vs_steps.json`` and ``.png`` in ``out``."""
+    from wamcore.demo.report import _pyplot
+    from wamcore.eval.results import read_records
+
+    out = Path(out)
+    points: dict[str, list[dict[str, Any]]] = {}
+    for tag in ("subgoal", "no_subgoal"):
+        for folder in sorted((out / "eval" / tag).glob("step-*")):
+            if not (folder / "results.jsonl").is_file():
+                continue
+            rows = read_records(folder)
+            for suite in sorted({r["suite"] for r in rows}):
+                got = [bool(r["success"]) for r in rows if r["suite"] == suite]
+                points.setdefault(f"{tag}/{suite}", []).append(
+                    {"step": int(folder.name.split("-")[1]), "episodes": len(got), "successes": sum(got),
+                     "success_rate": sum(got) / len(got)})
+    baselines = {}
+    for mode in ("nearest", "first"):
+        folder = out / "eval" / f"replay_{mode}"
+        if (folder / "results.jsonl").is_file():
+            rows = read_records(folder)
+            for suite in sorted({r["suite"] for r in rows}):
+                got = [bool(r["success"]) for r in rows if r["suite"] == suite]
+                baselines[f"replay_{mode}/{suite}"] = sum(got) / len(got)
+    if not points:
+        raise RuntimeError(f"{out / 'eval'}: no evaluated checkpoint to plot (run the eval step first)")
+    result = {"points": points, "baselines": baselines}
+    atomic_write_json(out / "success_vs_steps.json", result)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for name, pts in sorted(points.items()):
+        pts = sorted(pts, key=lambda p: p["step"])
+        ax.plot([p["step"] for p in pts], [100 * p["success_rate"] for p in pts], marker="o",
+                linestyle="-" if name.startswith("subgoal") else "--",
+                label=f"{name} (n={pts[-1]['episodes']} at the last step)")
+    for name, rate in sorted(baselines.items()):
+        ax.axhline(100 * rate, linewidth=0.8, linestyle=":", color="grey")
+        ax.annotate(name, (0, 100 * rate), fontsize=7, color="grey", va="bottom")
+    ax.set_xlabel("stage-2 step")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-3, 103)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    from wamcore.io import atomic_path
+
+    with atomic_path(out / "success_vs_steps.png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return {"json": str(out / "success_vs_steps.json"), "png": str(out / "success_vs_steps.png")}
