@@ -41,6 +41,11 @@ def test_report_holds_every_artefact(demo):
     facts = json.loads((report / "demo.json").read_text())
     assert facts["verify_ok"] and facts["episodes_recorded"] >= 2
     assert {"future_mse_decoder", "future_mse_copy_current"} <= set(facts["stage1_heldout"])
+    expect = (report / "README.md").read_text()
+    pooled = facts["eval"]
+    assert f"Closed-loop success: {pooled['successes']} / {pooled['episodes']}." in expect
+    assert f"stage 2 for {config['stage2']['steps']} steps" in expect and "cannot show: a policy that works" in expect
+    assert str(report / "README.md") in printed
 
 
 def test_exported_policy_passes_verify(demo):

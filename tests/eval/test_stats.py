@@ -178,3 +178,17 @@ def test_compare_refuses_episodes_missing_from_both_or_outside_the_spec(tmp_path
     pa, pb = _one_task_folders(tmp_path / "c", spec_keys, spec_keys)
     res = compare_folders(pa, pb)
     assert res["complete"] is True and res["missing_keys"] == res["extra_keys"] == [] and res["pooled"]["episodes"] == 3
+
+
+def test_compare_table_shows_how_small_a_tiny_p_is(tmp_path):
+    """36 discordant pairs one way and 1 the other: p ~ 5.5e-10, which four decimals would print as 0.0000."""
+    spec = EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=(0,), max_steps=100),), trials_per_task=50)
+    a = {("libero_object", 0, i): i < 37 for i in range(50)}
+    b = {("libero_object", 0, i): i == 49 or i == 0 for i in range(50)}
+    _write_folder(tmp_path / "a", spec, a)
+    _write_folder(tmp_path / "b", spec, b)
+    res = compare_folders(tmp_path / "a", tmp_path / "b")
+    row = res["pooled"]
+    assert (row["b_only_a"], row["c_only_b"]) == (36, 1)
+    assert f"{row['p_value']:.1e}" == "5.5e-10" and "5.5e-10" in compare_table(res)
+    assert "0.0000" not in compare_table(res)

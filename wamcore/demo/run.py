@@ -79,6 +79,30 @@ def _eval_spec(size: DemoSize):
                     policy_image_size=size.image_size, hard_reset=False)
 
 
+def expectations(size: DemoSize, stage2_final: dict, pooled: dict) -> str:
+    """The report's first page: what this short run shows and what it cannot, with its own numbers."""
+    flow = stage2_final.get("flow")
+    flow_text = "n/a" if flow is None else f"{flow:.3f}"
+    succ, n = pooled.get("successes", "?"), pooled.get("episodes", "?")
+    return f"""# What this demo shows, and what it cannot
+
+This run recorded {len(size.record_tasks) * size.record_trials} scripted demonstrations, trained stage 1 for
+{size.stage1_steps} steps and stage 2 for {size.stage2_steps} steps at the tiny preset with random initial weights,
+exported and verified the deploy checkpoint, and evaluated it closed loop on {n} episodes of at most
+{size.eval_max_steps} control steps. Closed-loop success: {succ} / {n}. Final stage-2 flow loss: {flow_text}.
+
+What it shows: every part of the pipeline runs on this machine and fits together (recording, both
+training stages, the bitwise-verified export, the simulator loop, the report).
+
+What it cannot show: a policy that works. {size.stage2_steps} stage-2 steps from random weights leave the
+flow loss far above where closed-loop success begins (in `wamcore learn`'s CPU recipe the first
+successes came with the loss near 0.2 after thousands of steps on 40 demonstrations), and the
+episode cap of {size.eval_max_steps} steps is shorter than many expert demonstrations (100 to 180 steps on
+libero_object task 0). Expect 0 successes here; a nonzero count is luck, not skill. For a policy
+trained to succeed, run `wamcore learn run` (README: "Train a policy that works on a CPU").
+"""
+
+
 def run_config(backbone: str, dataset: Path, out: Path, size: DemoSize):
     from wamcore.policy.presets import tiny_policy_config
     from wamcore.train.config import RunConfig
@@ -225,7 +249,9 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
              "subgoal_picture": pca, "eval": summary.get("pooled", summary), "verify_ok": verdict.ok,
              "versions": library_versions()}
     atomic_write_json(report / "demo.json", facts)
+    atomic_write_text(report / "README.md", expectations(cfg, s2.last_metrics, summary.get("pooled", summary)))
     artefacts = {
+        "what to expect": report / "README.md",
         "config": report / "config.json",
         "metrics": report / "stage2_metrics.jsonl",
         "loss plot": losses,

@@ -10,6 +10,11 @@ from wamcore.eval.results import ResultsError, key_of, key_str, read_records, re
 from wamcore.eval.spec import spec_differences
 
 
+def _p_text(p: float) -> str:
+    """Four decimals, or two significant digits below 1e-4 (a table of 0.0000 hides how small)."""
+    return f"{p:.4f}" if p >= 1e-4 else f"{p:.1e}"
+
+
 def mcnemar_exact(b: int, c: int) -> float:
     """Two-sided exact McNemar p-value: binomial(b + c, 1/2), p = min(1, 2 P(X <= min(b, c)))."""
     if b < 0 or c < 0:
@@ -139,7 +144,7 @@ def compare_table(result: dict[str, Any]) -> str:
     for r in result["suites"] + [result["pooled"]]:
         table.append((
             r["group"], str(r["episodes"]), f"{r['success_a_pct']:.2f}", f"{r['success_b_pct']:.2f}",
-            f"{r['diff_pp']:+.2f}", str(r["b_only_a"]), str(r["c_only_b"]), f"{r['p_value']:.4f}",
+            f"{r['diff_pp']:+.2f}", str(r["b_only_a"]), str(r["c_only_b"]), _p_text(r["p_value"]),
             "holds" if r["retention_holds"] else "fails",
         ))
     widths = [max(len(row[i]) for row in table) for i in range(len(header))]

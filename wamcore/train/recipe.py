@@ -283,7 +283,9 @@ def plot_success_vs_steps(out: str | Path) -> dict[str, Any]:
                 label=f"{name} (n={pts[-1]['episodes']} at the last step)")
     for name, rate in sorted(baselines.items()):
         ax.axhline(100 * rate, linewidth=0.8, linestyle=":", color="grey")
-        ax.annotate(name, (0, 100 * rate), fontsize=7, color="grey", va="bottom")
+        # at the left edge whatever the step range (x = 0 is off the axis when the first point is at 1,000)
+        ax.annotate(f"{name} {100 * rate:.0f} %", (0.01, 100 * rate), xycoords=("axes fraction", "data"),
+                    fontsize=7, color="grey", va="bottom")
     ax.set_xlabel("stage-2 step")
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-3, 103)
