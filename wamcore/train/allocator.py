@@ -5,8 +5,8 @@ glibc serves every allocation above its mmap threshold (128 KiB, raised dynamica
 that allocates and frees the same activation buffers each step page-faults them in again
 every time: on the 2-core development machine a third of a stage-1 step was kernel time.
 Raising the mmap threshold and the trim threshold once, at the start of a run, keeps those
-buffers in the heap: the stage-1 model step went from 52 to 84 samples/s
-(``benchmarks/learn_throughput.py``). Only speed changes; every computed number is the same.
+buffers in the heap: the stage-1 model step went from 86 to 120 samples/s and the stage-2 one
+from 46 to 57 (``benchmarks/learn_throughput.py --allocator default|keep``). Only speed changes; every computed number is the same.
 """
 
 from __future__ import annotations
