@@ -83,7 +83,7 @@ def expectations(size: DemoSize, stage2_final: dict, pooled: dict) -> str:
     """The report's first page: what this short run shows and what it cannot, with its own numbers."""
     flow = stage2_final.get("flow")
     flow_text = "n/a" if flow is None else f"{flow:.3f}"
-    succ, n = pooled.get("successes", "?"), pooled.get("episodes", "?")
+    succ, n = pooled["successes"], pooled["episodes"]
     return f"""# What this demo shows, and what it cannot
 
 This run recorded {len(size.record_tasks) * size.record_trials} scripted demonstrations, trained stage 1 for
