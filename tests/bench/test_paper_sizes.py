@@ -29,7 +29,8 @@ def ln(w: int) -> int:
 
 def teacher_params(s: WorldModelSpec) -> int:
     w, h = s.resolved_teacher_width, int(s.resolved_teacher_width * s.mlp_ratio)
-    n = lin(s.feature_dim, w) + s.num_tokens * w + 2 * w + ln(w) + w  # in, pos, time, memory norm, query
+    segments = 3 if s.teacher_input == "pair_and_difference" else 2  # [h_t, h_t+D(, difference)]
+    n = lin(s.feature_dim, w) + s.num_tokens * w + segments * w + ln(w) + w  # in, pos, time, memory norm, query
     n += ln(w) + lin(w, 2 * s.latent_dim)  # out norm, (mu, logvar) head
     mlp = lin(w, h) + lin(h, w)
     if s.teacher_joint_attention:  # query read (attention + MLP w->w), then joint self-attention layers

@@ -24,10 +24,11 @@ def test_report_holds_every_artefact(demo):
     out, printed = demo
     report = out / "report"
     for name in ("config.json", "stage1_metrics.jsonl", "stage2_metrics.jsonl", "losses.png", "eval_summary.md",
-                 "rollout.mp4", "features_pca.png", "verify.txt", "demo.json", "stage1_heldout.json"):
+                 "rollout.mp4", "features_pca.png", "verify.txt", "demo.json", "stage1_health.json",
+                 "stage2_health.json"):
         path = report / name
         assert path.is_file() and path.stat().st_size > 0, name
-        assert str(path) in printed or name in ("stage1_metrics.jsonl", "stage1_heldout.json"), name
+        assert str(path) in printed or name == "stage1_metrics.jsonl", name
     for png in ("losses.png", "features_pca.png"):
         assert (report / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     config = json.loads((report / "config.json").read_text())
@@ -40,12 +41,14 @@ def test_report_holds_every_artefact(demo):
     assert frames and frames[0].width == 2 * frames[0].height  # both views side by side
     facts = json.loads((report / "demo.json").read_text())
     assert facts["verify_ok"] and facts["episodes_recorded"] >= 2
-    assert {"future_mse_decoder", "future_mse_copy_current"} <= set(facts["stage1_heldout"])
+    assert {"active_dims", "kl_per_dim", "future_error", "probe_r2"} <= set(facts["stage1_health"])
+    assert {"mapper_r2", "mapper_cosine", "subgoal_error"} <= set(facts["stage2_health"])
     expect = (report / "README.md").read_text()
     pooled = facts["eval"]
     assert f"Closed-loop success: {pooled['successes']} / {pooled['episodes']}." in expect
     assert f"stage 2 for {config['stage2']['steps']} steps" in expect and "cannot show: a policy that works" in expect
     assert str(report / "README.md") in printed
+    assert "stage-1 health @ step" in expect and "stage-2 health @ step" in expect
 
 
 def test_exported_policy_passes_verify(demo):

@@ -41,7 +41,8 @@ def test_stage1_overfits_a_fixed_batch(synthetic_dataset, run_factory, tmp_path)
         opt.zero_grad()
         parts["total"].backward()
         opt.step()
-        history.append(float(parts["total"].detach()))
+        # what is fitted: the free-bits KL floor (kl_free_bits x latent_dim x beta_kl) is a constant
+        history.append(float((parts["future"] + world.spec.lambda_state * parts["state"]).detach()))
     assert history[-1] < history[0] / 10, history[::25]
 
 

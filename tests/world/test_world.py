@@ -97,7 +97,7 @@ def test_stage1_loss_terms():
     mu, logvar = torch.randn(3, 8), torch.randn(3, 8) * 0.1
     ps, ts = torch.randn(3, 5), torch.randn(3, 5)
     m = torch.rand(3, 5) > 0.5
-    spec = SPEC.model_copy(update={"lambda_state": 0.3, "beta_kl": 0.01})
+    spec = SPEC.model_copy(update={"lambda_state": 0.3, "beta_kl": 0.01, "kl_free_bits": 0.0})
     out = stage1_loss(h, f, ps, ts, m, mu, logvar, spec)
     fut = torch.nn.functional.smooth_l1_loss(h, f, beta=0.1)
     assert out["future"].item() == pytest.approx(fut.item(), rel=1e-6)
@@ -105,6 +105,16 @@ def test_stage1_loss_terms():
     want = fut + 0.3 * masked_state_l2(ps, ts, m) + 0.01 * kl_standard_normal(mu, logvar)
     assert out["total"].item() == pytest.approx(want.item(), rel=1e-6)
     assert stage1_loss(h, f, None, None, None, mu, logvar, spec)["state"].item() == 0.0
+    # free bits: per-dimension batch-mean KL below the floor counts as the floor, with no gradient
+    free = spec.model_copy(update={"kl_free_bits": 0.5})
+    per_dim = 0.5 * (mu.pow(2) + logvar.exp() - 1 - logvar).mean(0)
+    got = stage1_loss(h, f, ps, ts, m, mu, logvar, free)
+    want = fut + 0.3 * masked_state_l2(ps, ts, m) + 0.01 * per_dim.clamp_min(0.5).sum()
+    assert got["total"].item() == pytest.approx(want.item(), rel=1e-6)
+    assert got["kl"].item() == pytest.approx(out["kl"].item(), rel=1e-6)  # the logged KL is the plain one
+    mu_g = torch.zeros(3, 8, requires_grad=True)
+    stage1_loss(h, f, None, None, None, mu_g, torch.zeros(3, 8), free)["total"].backward()
+    assert (mu_g.grad == 0).all()  # a posterior at the prior is inside the free nats: nothing pulls it
 
 
 def test_state_head_categories():

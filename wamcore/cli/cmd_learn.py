@@ -42,6 +42,14 @@ def register(sub) -> None:
     o.add_argument("--json-out", help="write the result here (atomically) as well as to stdout")
     o.add_argument("--no-progress", action="store_true")
     o.set_defaults(func=open_loop)
+    h = own.add_parser("health", help="the latent's health report of a stage-1 or stage-2 checkpoint "
+                                      "(held-out episodes; docs/stage1.md)")
+    h.add_argument("checkpoint", help="a stage-1 or stage-2 checkpoint folder")
+    h.add_argument("--dataset", default=None, help="the recording (default: the one the checkpoint was trained on)")
+    h.add_argument("--val-episodes", type=int, default=None,
+                   help="held-out episodes, the last ones (default: data.val_episodes of the training run)")
+    h.add_argument("--json-out", help="write the report here (atomically) as well as to stdout")
+    h.set_defaults(func=health)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -119,4 +127,24 @@ def open_loop(args) -> int:
     if args.json_out:
         atomic_write_json(args.json_out, result)
     print(json.dumps(result, indent=2))
+    return 0
+
+
+def health(args) -> int:
+    import sys
+
+    from wamcore.errors import UsageError, WamcoreError
+    from wamcore.io import atomic_write_json
+    from wamcore.train.stages import checkpoint_health
+
+    try:
+        report = checkpoint_health(args.checkpoint, args.dataset, args.val_episodes)
+    except WamcoreError:
+        raise
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from exc
+    print(report["line"], file=sys.stderr)
+    if args.json_out:
+        atomic_write_json(args.json_out, report)
+    print(json.dumps(report, indent=2))
     return 0

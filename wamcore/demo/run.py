@@ -46,6 +46,8 @@ class DemoSize(StrictModel):
     eval_trials: PositiveInt = 1
     eval_max_steps: PositiveInt = 120
     workers: PositiveInt = 2
+    #: the ci size is a smoke run too short for stage 1 to learn: keep its collapsed latent
+    allow_collapsed_latent: bool = False
 
 
 SIZES: dict[str, DemoSize] = {
@@ -54,7 +56,8 @@ SIZES: dict[str, DemoSize] = {
                         val_episodes=2, eval_tasks=(0, 1), eval_max_steps=120),
     # the same path at the smallest size that still exercises every stage (CI)
     "ci": DemoSize(record_tasks=(0,), record_trials=2, stage1_steps=30, stage1_batch=8, stage2_steps=8,
-                   stage2_batch=4, val_episodes=1, eval_tasks=(0,), eval_max_steps=16, workers=1),
+                   stage2_batch=4, val_episodes=1, eval_tasks=(0,), eval_max_steps=16, workers=1,
+                   allow_collapsed_latent=True),
 }
 SUITE = "libero_object"
 
@@ -79,8 +82,19 @@ def _eval_spec(size: DemoSize):
                     policy_image_size=size.image_size, hard_reset=False)
 
 
-def expectations(size: DemoSize, stage2_final: dict, pooled: dict) -> str:
+def expectations(size: DemoSize, stage2_final: dict, pooled: dict, health1: dict | None = None,
+                 health2: dict | None = None) -> str:
     """The report's first page: what this short run shows and what it cannot, with its own numbers."""
+    from wamcore.world.health import stage1_line, stage2_line
+
+    lines = []
+    if health1:
+        lines.append("- " + stage1_line(health1) + ("  (collapsed: the latent carries nothing)"
+                                                    if health1.get("collapsed") else ""))
+    if health2:
+        lines.append("- " + stage2_line(health2))
+    health = ("\n## Is the latent action alive?\n\nHeld-out episodes (`stage1_health.json`, `stage2_health.json`; "
+              "docs/stage1.md says how to read them):\n\n" + "\n".join(lines) + "\n") if lines else ""
     flow = stage2_final.get("flow")
     flow_text = "n/a" if flow is None else f"{flow:.3f}"
     succ, n = pooled["successes"], pooled["episodes"]
@@ -98,9 +112,9 @@ What it cannot show: a policy that works. {size.stage2_steps} stage-2 steps from
 flow loss far above where closed-loop success begins (in `wamcore learn`'s CPU recipe the first
 successes came with the loss near 0.2 after thousands of steps on 40 demonstrations), and the
 episode cap of {size.eval_max_steps} steps is shorter than many expert demonstrations (100 to 180 steps on
-libero_object task 0). Expect 0 successes here; a nonzero count is luck, not skill. For a policy
-trained to succeed, run `wamcore learn run` (README: "Train a policy that works on a CPU").
-"""
+libero_object task 0). Expect 0 successes here; a nonzero count is luck, not skill. The longer CPU
+recipe is `wamcore learn run` (README: "Train a policy on a CPU: what was measured").
+{health}"""
 
 
 def run_config(backbone: str, dataset: Path, out: Path, size: DemoSize):
@@ -113,7 +127,7 @@ def run_config(backbone: str, dataset: Path, out: Path, size: DemoSize):
         "data": {"dataset": str(dataset), "delta": size.delta, "val_episodes": size.val_episodes},
         "stage1": {"steps": size.stage1_steps, "batch_size": size.stage1_batch, "output_dir": str(out / "stage1"),
                    "log_every": 5, "checkpoint_every": max(size.stage1_steps // 2, 1), "optim": {"lr_world": 1e-3},
-                   "device": "auto"},
+                   "device": "auto", "health": {"allow_collapsed_latent": size.allow_collapsed_latent}},
         "stage2": {"steps": size.stage2_steps, "batch_size": size.stage2_batch, "output_dir": str(out / "stage2"),
                    "log_every": 5, "checkpoint_every": max(size.stage2_steps // 2, 1),
                    "optim": {"lr_backbone": 3e-4, "lr_expert": 3e-4, "lr_world": 3e-4, "lr_mapper": 3e-4},
@@ -149,6 +163,15 @@ def feature_picture(policy, dataset: Path, delta: int, out: Path) -> dict:
             "mse_copy_current": float(np.mean((h_t - h_future[0].numpy()) ** 2))}
 
 
+def _copy_health(run_dir: Path, kind: str, report: Path) -> dict:
+    """The stage's last health report (written by train at its checkpoints) into the report."""
+    src = run_dir / f"{kind}_health.json"
+    if not src.is_file():
+        return {}
+    shutil.copyfile(src, report / src.name)
+    return json.loads(src.read_text())
+
+
 def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
              size: Literal["default", "ci"] = "default", workers: int | None = None) -> dict[str, Path]:
     from wamcore.data.lerobot import LeRobotDataset
@@ -161,7 +184,6 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     from wamcore.plugins import get_adapter_class
     from wamcore.policy.runtime import load_policy
     from wamcore.train.loop import train
-    from wamcore.train.probe import stage1_heldout_report
     from wamcore.train.stages import Stage1Runner, Stage2Runner
 
     get_adapter_class(backbone)  # an unknown backbone fails before any work
@@ -201,14 +223,13 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     _say(2, total, f"training stage 1 (latent world model) for {cfg.stage1_steps} steps -> {out / 'stage1'}")
     runner1 = Stage1Runner()
     s1 = train(run, runner1, progress=True)
-    train_pairs, val_pairs = runner1.datasets(run)
-    heldout = stage1_heldout_report(s1.model, train_pairs, val_pairs) if val_pairs is not None else {}
-    atomic_write_json(report / "stage1_heldout.json", heldout)
+    health1 = _copy_health(out / "stage1", "stage1", report)
     t = lap("stage1", t)
 
     # 3. stage 2
     _say(3, total, f"training stage 2 (policy, backbone {backbone}) for {cfg.stage2_steps} steps -> {out / 'stage2'}")
     s2 = train(run, Stage2Runner(), progress=True)
+    health2 = _copy_health(out / "stage2", "stage2", report)
     t = lap("stage2", t)
 
     # 4. export and verify
@@ -245,11 +266,12 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     shutil.copyfile(out / "config" / "run.json", report / "config.json")
     timings["total"] = round(time.perf_counter() - t_start, 1)
     facts = {"backbone": backbone, "size": size, "episodes_recorded": ds.num_episodes, "timings_s": timings,
-             "stage1_final": s1.last_metrics, "stage2_final": s2.last_metrics, "stage1_heldout": heldout,
+             "stage1_final": s1.last_metrics, "stage2_final": s2.last_metrics, "stage1_health": health1, "stage2_health": health2,
              "subgoal_picture": pca, "eval": summary.get("pooled", summary), "verify_ok": verdict.ok,
              "versions": library_versions()}
     atomic_write_json(report / "demo.json", facts)
-    atomic_write_text(report / "README.md", expectations(cfg, s2.last_metrics, summary.get("pooled", summary)))
+    atomic_write_text(report / "README.md", expectations(cfg, s2.last_metrics, summary.get("pooled", summary),
+                                                         health1, health2))
     artefacts = {
         "what to expect": report / "README.md",
         "config": report / "config.json",
@@ -259,6 +281,8 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
         "rollout video": video,
         "feature picture": report / "features_pca.png",
         "verify": report / "verify.txt",
+        "stage-1 health": report / "stage1_health.json",
+        "stage-2 health": report / "stage2_health.json",
         "deploy export": deploy,
         "dataset": dataset,
         "facts": report / "demo.json",

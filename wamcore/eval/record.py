@@ -63,6 +63,9 @@ class RecordOptions(StrictModel):
     keep_failures: bool = False
     fps: Literal[20] = CONTROL_HZ
     video_codec: Literal["libx264", "libsvtav1", "libopenh264", "mpeg4"] = "libx264"
+    #: "image": lossless PNG frames in the parquet (what the evaluator feeds the policy, bit for
+    #: bit); "video": MP4 (smaller, lossy: ~36 dB against the raw render at 64 px)
+    camera_dtype: Literal["video", "image"] = "video"
     robot_type: str = "panda"
 
 
@@ -152,7 +155,7 @@ def record_dataset(
     size = spec.policy_image_size
     counts = {"recorded": 0, "dropped_failures": 0}
     t0 = time.time()
-    with LeRobotWriter(out, fps=options.fps, features=libero_features(size), robot_type=options.robot_type,
+    with LeRobotWriter(out, fps=options.fps, features=libero_features(size, camera_dtype=options.camera_dtype), robot_type=options.robot_type,
                        video_codec=options.video_codec, resume=True) as writer:
         if not cfg_path.exists():
             atomic_write_text(cfg_path, json.dumps(config, indent=2, sort_keys=True) + "\n")

@@ -44,6 +44,25 @@ class OptimSpec(StrictModel):
     schedule: Literal["constant", "cosine"] = "constant"
 
 
+class HealthSpec(StrictModel):
+    """The health report written at every checkpoint (``stage1_health.json`` /
+    ``stage2_health.json`` beside the metrics; wamcore.world.health), from held-out episodes."""
+
+    #: None: when data.val_episodes > 0 (else a warning says it is skipped); True: required
+    #: (no held-out episodes is then an error); False: off
+    check: bool | None = None
+    #: held-out pairs the report is computed on (evenly spaced over the held-out episodes)
+    max_pairs: PositiveInt = 512
+    #: training pairs the stage-1 linear probe (z -> action chunk) is fitted on
+    probe_pairs: PositiveInt = 2048
+    #: stage 1 ends with an error (CollapsedLatentError) when fewer dims are active ...
+    min_active_dims: int = Field(default=2, ge=0)
+    #: ... or the decoder's future error with the true z exceeds this times the shuffled-z error
+    max_true_over_shuffled: PositiveFloat = 0.95
+    #: keep a stage-1 run whose latent is unused (saved with the run)
+    allow_collapsed_latent: bool = False
+
+
 class TrainSpec(StrictModel):
     steps: PositiveInt = 1000
     #: global batch (split evenly across ranks)
@@ -64,6 +83,7 @@ class TrainSpec(StrictModel):
     #: resume even though this config differs from the checkpoint's (the change is logged in
     #: config_changes.jsonl); otherwise such a resume is an error naming the fields
     allow_config_change: bool = False
+    health: HealthSpec = HealthSpec()
 
 
 class RunConfig(StrictModel):

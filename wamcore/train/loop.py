@@ -157,6 +157,8 @@ def _truncate_metrics(path: Path, upto_step: int) -> None:
 #: fields that do not change what a run computes: they may differ on resume
 RESUME_FREE = {"train.log_every", "train.checkpoint_every", "train.keep_checkpoints", "train.allow_config_change",
                "data.num_workers", "data.frame_cache"}  # none of these changes what is trained
+RESUME_FREE |= {f"train.health.{k}" for k in ("check", "max_pairs", "probe_pairs", "min_active_dims",
+                                              "max_true_over_shuffled", "allow_collapsed_latent")}
 
 
 #: dotted old name -> new name of renamed fields, as saved in older checkpoints
@@ -311,16 +313,55 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         if on_step is not None:
             on_step(done, row)
         if done % spec.checkpoint_every == 0 or done == spec.steps:
+            collapsed = None
             if info.is_main:
                 _save(configs, runner, model, opt, index_names, done, run_dir, spec, masters)
+                collapsed = _health(runner, model, done, run_dir, spec)
             D.barrier(info)
+            if collapsed is not None:
+                bar.close()
+                D.shutdown(info)
+                raise collapsed
         done_here += 1
     bar.close()
+    if done_here == 0 and start == spec.steps and info.is_main:
+        # a finished run resumed: its verdict stands again (a collapsed stage 1 is not passed on)
+        collapsed = _health(runner, model, start, run_dir, spec)
+        if collapsed is not None:
+            D.shutdown(info)
+            raise collapsed
     final = checkpoints(run_dir)
     if info.is_main and final:
         logger.info("%s: at step %d of %d; newest checkpoint %s", runner.kind, start + done_here, spec.steps, final[-1])
     D.shutdown(info)
     return TrainResult(run_dir, final[-1] if final else run_dir, last, model)
+
+
+def _health(runner: StageRunner, model: nn.Module, step: int, run_dir: Path, spec: TrainSpec) -> Exception | None:
+    """Write the stage's health report of this checkpoint (``<kind>_health.json``, and a line in
+    ``<kind>_health.jsonl``) and print it; returns the error that ends a collapsed stage 1."""
+    report_fn = getattr(runner, "health", None)
+    if report_fn is None:
+        return None
+    was_training = model.training
+    model.eval()
+    try:
+        result = report_fn(model, step, spec)
+    finally:
+        model.train(was_training)
+    if result is None:
+        return None
+    report, line, error = result
+    atomic_write_json(run_dir / f"{runner.kind}_health.json", report)
+    _truncate_metrics(run_dir / f"{runner.kind}_health.jsonl", step - 1)
+    append_jsonl(run_dir / f"{runner.kind}_health.jsonl", report)
+    logger.info("%s", line)
+    if error is not None and step == spec.steps:
+        if spec.health.allow_collapsed_latent:
+            logger.warning("%s (kept: %s.health.allow_collapsed_latent is true)", error, runner.kind)
+            return None
+        return error
+    return None
 
 
 def _configs(run: RunConfig, runner: StageRunner, spec: TrainSpec) -> dict:

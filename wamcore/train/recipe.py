@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, PositiveInt
 
@@ -44,6 +44,8 @@ class RecipeSize(StrictModel):
     anchored: tuple[str, ...] = ("basket_1",)
     image_size: PositiveInt = 64
     render_size: PositiveInt = 128
+    #: how recorded frames are stored: "image" is lossless (training sees what evaluation feeds)
+    camera_dtype: Literal["video", "image"] = "image"
     delta: PositiveInt = 8
     val_episodes: int = 2
     stage1_steps: PositiveInt = 3000
@@ -147,7 +149,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     ``stage2_stop_at``: end stage 2 at that step (a checkpoint step) with the full run's config
     and schedule, so the run is the same run's prefix (an ablation compared at a checkpoint);
     a later call without it goes on to the end."""
-    from wamcore.eval.record import record_dataset
+    from wamcore.eval.record import RecordOptions, record_dataset
     from wamcore.eval.runner import run_eval
     from wamcore.scripted import make_scripted_policy
     from wamcore.train.loop import checkpoints, train
@@ -177,6 +179,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     if "record" in steps:
         timed("record", lambda: {k: v for k, v in record_dataset(
             make_scripted_policy(), record_spec(cfg), out / "dataset", workers=cfg.sim_workers,
+            options=RecordOptions(camera_dtype=cfg.camera_dtype),
             progress=progress, mujoco_gl=mujoco_gl).items() if k != "eval"})
     if "check" in steps:
         from wamcore.eval.placements import check_heldout

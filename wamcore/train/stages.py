@@ -109,6 +109,9 @@ class Stage1Model(nn.Module):
             raise SpecError(f"the vision encoder gives {self.encoder.num_tokens} tokens of {self.encoder.feature_dim}, "
                             f"world.num_tokens={policy.world.num_tokens}, world.feature_dim={policy.world.feature_dim}")
         self.world = LatentWorldModel(policy.world)
+        # Delta s is divided by this in the state term (its spread over the training pairs,
+        # set by the runner; saved with the checkpoint)
+        self.register_buffer("delta_state_scale", torch.ones(max(policy.world.state_dim, 1)))
         self.normalizer: Normalizer | None = None
         self.cache: FeatureCache | None = None
 
@@ -162,7 +165,29 @@ class Stage1Runner:
                                             state_key=run.policy.action.state_key, episodes=eps, frames=frames)
         self._datasets = (_WithDelta(make(train_eps), run.data.delta),
                           _WithDelta(make(val_eps), run.data.delta) if val_eps else None)
+        self._run, self._val_eps = run, val_eps
+        if model.world.state_head is not None and run.policy.world.state_delta_scale == "train_std":
+            model.delta_state_scale.copy_(delta_state_scale(ds, run.policy.action.state_key, train_eps,
+                                                            run.data.delta))
         return model
+
+    def health(self, model: Stage1Model, step: int, spec: TrainSpec):
+        """(report, line, error or None) of this checkpoint; None when the check is off."""
+        from wamcore.world.health import collapse_message, collapse_reasons, stage1_line
+
+        if not health_wanted(spec, self._val_eps, "stage1"):
+            return None
+        train_ds, val_ds = self._datasets
+        report = stage1_health(model, train_ds, val_ds, step, spec.health)
+        reasons = collapse_reasons(report, spec.health.min_active_dims, spec.health.max_true_over_shuffled)
+        report["collapsed"] = bool(reasons)
+        report["allow_collapsed_latent"] = spec.health.allow_collapsed_latent
+        error = None
+        if reasons:
+            from wamcore.world.health import CollapsedLatentError
+
+            error = CollapsedLatentError(collapse_message(report, reasons, f"{spec.output_dir} step {step}"))
+        return report, stage1_line(report), error
 
     def datasets(self, run: RunConfig):
         assert self._datasets is not None, "build() first"
@@ -179,7 +204,7 @@ class Stage1Runner:
         pred_ds = delta = mask = None
         if model.world.state_head is not None:
             s_t = batch["state"].to(dev)
-            delta = batch["delta_state"].to(dev)
+            delta = batch["delta_state"].to(dev) / model.delta_state_scale
             mask = torch.ones_like(delta, dtype=torch.bool)
             pred_ds = model.world.state_head(s_t, z)
         parts = stage1_loss(pred, h_f, pred_ds, delta, mask, post.mu, post.logvar, model.world.spec)
@@ -187,6 +212,98 @@ class Stage1Runner:
 
     def normalization(self, model: Stage1Model) -> dict | None:
         return model.normalizer.to_json() if model.normalizer is not None else None
+
+
+def delta_state_scale(ds: LeRobotDataset, state_key: str, episodes: list[int], delta: int) -> torch.Tensor:
+    """Per-dimension standard deviation of s_{t+Delta} - s_t over the training pairs (floored
+    so a constant dimension is not blown up)."""
+    import numpy as np
+
+    states = ds.column(state_key)
+    deltas = []
+    for e in episodes:
+        lo, hi = ds.episode_range(e)
+        if hi - lo > delta:
+            deltas.append(states[lo + delta:hi] - states[lo:hi - delta])
+    if not deltas:
+        return torch.ones(states.shape[1])
+    std = torch.from_numpy(np.concatenate(deltas).astype(np.float64).std(0))
+    return std.clamp_min(max(float(std.max()) * 1e-3, 1e-8)).float()
+
+
+def health_wanted(spec: TrainSpec, val_eps: list[int], kind: str) -> bool:
+    """Whether this stage's health report runs; asked for without held-out episodes is an error."""
+    check = spec.health.check
+    if check is False:
+        return False
+    if not val_eps:
+        if check:
+            raise ConfigError(f"{kind}.health.check is true but data.val_episodes is 0: the health report is "
+                              "computed on held-out episodes; set data.val_episodes >= 1")
+        if not getattr(health_wanted, f"_warned_{kind}", False):
+            import logging
+
+            logging.getLogger(__name__).warning(
+                "%s: no held-out episodes (data.val_episodes = 0), so the latent's health is not checked", kind)
+            setattr(health_wanted, f"_warned_{kind}", True)
+        return False
+    return True
+
+
+def _even(n: int, k: int) -> list[int]:
+    """k indices spread evenly over range(n) (all of them when k >= n)."""
+    if k >= n:
+        return list(range(n))
+    return sorted({int(i * n / k) for i in range(k)})
+
+
+@torch.no_grad()
+def _stage1_pass(model: "Stage1Model", ds, idx: list[int], batch_size: int = 64):
+    from wamcore.data.windows import collate
+
+    out: dict[str, list] = {k: [] for k in ("mu", "logvar", "h_t", "h_f", "state", "delta", "actions", "ep", "fr")}
+    for lo in range(0, len(idx), batch_size):
+        samples = [ds[i] for i in idx[lo:lo + batch_size]]
+        if "actions" not in samples[0]:
+            raise ValueError("stage-1 health: the samples carry no actions (the probe needs the action chunk)")
+        batch = collate(samples)
+        h_t, h_f, post, _, _ = model.posterior_and_prediction(batch, None)
+        out["mu"].append(post.mu.float().cpu())
+        out["logvar"].append(post.logvar.float().cpu())
+        out["h_t"].append(h_t.float().cpu())
+        out["h_f"].append(h_f.float().cpu())
+        out["state"].append(batch["state"].float())
+        out["delta"].append(batch["delta_state"].float())
+        out["actions"].append(batch["actions"].float())
+        out["ep"].extend(int(e) for e in batch["episode_index"])
+        out["fr"].extend(int(f) for f in batch["frame_index"])
+    return {k: (torch.cat(v) if k not in ("ep", "fr") else v) for k, v in out.items()}
+
+
+@torch.no_grad()
+def stage1_health(model: "Stage1Model", train_ds, val_ds, step: int, health) -> dict:
+    """The stage-1 health report (wamcore.world.health.stage1_report) of ``model``."""
+    from wamcore.world.health import HealthError, probe_r2, shuffled_partner, stage1_report
+
+    if val_ds is None or len(val_ds) == 0:
+        raise HealthError("stage-1 health needs held-out pairs (data.val_episodes >= 1)")
+    dev = model.encoder.mean.device
+    val = _stage1_pass(model, val_ds, _even(len(val_ds), health.max_pairs))
+    tr = _stage1_pass(model, train_ds, _even(len(train_ds), health.probe_pairs))
+    world = model.world
+    decode = lambda h, z: world.decoder(h.to(dev), z.to(dev)).float().cpu()  # noqa: E731
+    partner = shuffled_partner(val["ep"], val["fr"], min_gap=4 * int(val_ds[0]["delta"]))
+    probe = probe_r2(tr["mu"], tr["actions"], val["mu"], val["actions"])
+    state = None
+    if world.state_head is not None:
+        scale = model.delta_state_scale.cpu()
+        target = val["delta"] / scale
+        pred = world.state_head(val["state"].to(dev), val["mu"].to(dev)).float().cpu()
+        err, zero = float((pred - target).pow(2).mean()), float(target.pow(2).mean())
+        state = {"mse": err, "zero_change_mse": zero, "ratio": err / zero if zero > 0 else float("nan"),
+                 "units": "Delta s / its training-pair std per dimension"}
+    return stage1_report(mu=val["mu"], logvar=val["logvar"], h_t=val["h_t"], h_future=val["h_f"], decode=decode,
+                         partner=partner, probe=probe, state=state, step=step, episodes=val["ep"])
 
 
 class _WithDelta(torch.utils.data.Dataset):
@@ -258,7 +375,17 @@ class Stage2Runner:
         make = lambda eps: ChunkWindowDataset(ds, window, normalizer=policy.normalizer, episodes=eps,  # noqa: E731
                                               frames=frames)
         self._datasets = (make(train_eps), make(val_eps) if val_eps else None)
+        self._val_eps = val_eps
         return policy
+
+    def health(self, model: WorldActionPolicy, step: int, spec: TrainSpec):
+        """(report, line, None): the stage-2 health report; stage 2 never stops on it."""
+        from wamcore.world.health import stage2_line
+
+        if not health_wanted(spec, self._val_eps, "stage2"):
+            return None
+        report = stage2_health(model, self._datasets[1], step, spec.health)
+        return report, stage2_line(report), None
 
     def datasets(self, run: RunConfig):
         assert self._datasets is not None, "build() first"
@@ -295,3 +422,77 @@ class Stage2Runner:
 
     def normalization(self, model: WorldActionPolicy) -> dict | None:
         return model.normalizer.to_json()
+
+
+@torch.no_grad()
+def stage2_health(policy: WorldActionPolicy, val_ds, step: int, health, batch_size: int = 32) -> dict:
+    """The stage-2 health report (wamcore.world.health.stage2_report) on held-out windows whose
+    future frame is valid: the mapper's z_hat against the frozen teacher's z*, and the subgoal."""
+    from wamcore.data.windows import collate
+    from wamcore.world.health import HealthError, shuffled_partner, stage2_report
+
+    if val_ds is None or len(val_ds) == 0:
+        raise HealthError("stage-2 health needs held-out windows (data.val_episodes >= 1)")
+    idx = [i for i in _even(len(val_ds), 4 * health.max_pairs)]
+    dev = next(policy.expert.parameters()).device
+    acc: dict[str, list] = {k: [] for k in ("z_hat", "z_star", "h_t", "h_f")}
+    eps, frs = [], []
+    was = policy.training
+    policy.eval()
+    try:
+        for lo in range(0, len(idx), batch_size):
+            if sum(len(x) for x in acc["z_hat"]) >= health.max_pairs:
+                break
+            batch = collate([val_ds[i] for i in idx[lo:lo + batch_size]])
+            s2 = Stage2Batch.from_collated(batch, dev)
+            keep = s2.future_valid.cpu()
+            if not bool(keep.any()):
+                continue
+            out = policy.adapter(s2.obs)
+            z_hat = policy.mapper(out.latent_action_states.float())
+            h_t = policy.encoder(s2.obs.images[MAIN_VIEW])
+            h_f = policy.encoder(s2.future_image)
+            z_star = policy.world.teacher(h_t, h_f).mu
+            for k, v in (("z_hat", z_hat), ("z_star", z_star), ("h_t", h_t), ("h_f", h_f)):
+                acc[k].append(v.float().cpu()[keep])
+            eps.extend(int(e) for e, k in zip(batch["episode_index"], keep) if k)
+            frs.extend(int(f) for f, k in zip(batch["frame_index"], keep) if k)
+    finally:
+        policy.train(was)
+    if not acc["z_hat"]:
+        raise HealthError("stage-2 health: no held-out window has a valid future frame (episodes shorter than Delta)")
+    t = {k: torch.cat(v)[: health.max_pairs] for k, v in acc.items()}
+    eps, frs = eps[: len(t["z_hat"])], frs[: len(t["z_hat"])]
+    decode = lambda h, z: policy.world.decoder(h.to(dev), z.to(dev)).float().cpu()  # noqa: E731
+    partner = shuffled_partner(eps, frs, min_gap=4 * int(val_ds.config.delta))
+    return stage2_report(z_hat=t["z_hat"], z_star=t["z_star"], h_t=t["h_t"], h_future=t["h_f"], decode=decode,
+                         partner=partner, step=step, episodes=eps)
+
+
+def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_episodes: int | None = None) -> dict:
+    """The health report of a saved stage-1 or stage-2 checkpoint, on the held-out episodes of
+    ``dataset`` (default: the one it was trained on) split as ``val_episodes`` (default: as in
+    training). Builds the stage's runner from the checkpoint's own config."""
+    from wamcore.train.config import RunConfig
+
+    ckpt = open_checkpoint(path)
+    kind = ckpt.kind
+    data = dict(ckpt.meta["data"])
+    if dataset is not None:
+        data["dataset"] = str(dataset)
+    if val_episodes is not None:
+        data["val_episodes"] = int(val_episodes)
+    if int(data.get("val_episodes", 0)) < 1:
+        raise ConfigError(f"{ckpt.path / 'config.json'}: data.val_episodes is {data.get('val_episodes', 0)}: the health "
+                          "report is computed on held-out episodes; give --val-episodes N (N >= 1)")
+    policy = {k: v for k, v in ckpt.meta["policy"].items() if k != "observation"}
+    train_spec = {**ckpt.meta["train"], "init_from": None, "allow_random_teacher": True,
+                  "health": {**ckpt.meta["train"].get("health", {}), "check": True}}
+    run = RunConfig.model_validate({"policy": policy, "data": data, kind: train_spec})
+    runner = Stage1Runner() if kind == "stage1" else Stage2Runner()
+    spec = run.stage(kind)
+    model = runner.build(run, spec)
+    load_into(model, ckpt.weights(), ckpt.path / "model.safetensors")
+    model.eval()
+    report, line, _ = runner.health(model, ckpt.step, spec)
+    return {"kind": kind, "checkpoint": str(ckpt.path), "line": line, **report}

@@ -5,7 +5,12 @@
 - ``LatentWorldDecoder`` D_omega(h_t, z): AdaLN-Zero transformer blocks modulated by z,
   predicting the future features as h_t plus a residual; at initialisation D(h, z) == h.
 - ``StateGroundingHead`` g_xi(s_t, z) -> Delta s_t, one MLP per state category.
-- ``stage1_loss``: SmoothL1_beta(future) + lambda_s * masked L2(state) + beta_KL * KL.
+- ``stage1_loss``: SmoothL1_beta(future) + lambda_s * masked L2(state) + beta_KL * KL, the KL
+  with optional free bits per dimension.
+
+Whether the latent carries anything is measured by :mod:`wamcore.world.health`, not by the
+KL: a posterior that moves away from the prior the same way for every sample pays KL and
+carries nothing.
 """
 
 from __future__ import annotations
@@ -27,7 +32,16 @@ LOGVAR_RANGE = (-12.0, 8.0)  # keeps exp(logvar) finite in reduced precision
 class WorldModelSpec(StrictModel):
     """Sizes and loss weights of stage 1. Widths default to LaWAM's decoder (1024 x 12).
 
-    ``lambda_state`` and ``beta_kl`` are not given in the paper; the defaults are ours.
+    ``lambda_state``, ``beta_kl`` and ``kl_free_bits`` are not given in the paper; the defaults
+    are ours, chosen by measurement (docs/stage1.md, results/stage1/): ``lambda_state`` weighs
+    the state term on Delta s standardised per dimension with the training pairs' spread (the
+    stage-1 runner does that), ``kl_free_bits`` nats per dimension are not penalised (batch
+    mean KL per dimension, clamped from below), so the prior cannot pull an informative
+    dimension back to zero.
+
+    ``teacher_input="pair_and_difference"`` gives the teacher a third token segment,
+    h_{t+Delta} - h_t, beside the pair: softmax attention can only average tokens, so the
+    change between the frames is otherwise left for the query's MLP to reconstruct.
 
     ``teacher_joint_attention``: LaWAM's inverse-dynamics encoder. The query reads the token
     pair once (cross-attention block), then ``teacher_depth`` transformer layers run over the
@@ -54,8 +68,13 @@ class WorldModelSpec(StrictModel):
     #: there are several (LaWAM keeps 32 and gives a one-robot dataset one id)
     default_state_category: NonNegativeInt | None = None
     state_layout: Literal["mlp", "encode_decode"] = "mlp"
+    teacher_input: Literal["pair", "pair_and_difference"] = "pair_and_difference"
+    #: how the stage-1 runner scales Delta s in the state term: by its per-dimension spread
+    #: over the training pairs ("train_std"), or not at all ("none": raw deltas, ~1e-3)
+    state_delta_scale: Literal["train_std", "none"] = "train_std"
     lambda_state: float = Field(default=1.0, ge=0)
     beta_kl: float = Field(default=1e-3, ge=0)
+    kl_free_bits: float = Field(default=0.5, ge=0)
     smooth_l1_beta: PositiveFloat = 0.1
 
     @model_validator(mode="after")
@@ -161,7 +180,8 @@ class InverseDynamicsTeacher(nn.Module):
         w = spec.resolved_teacher_width
         self.in_proj = nn.Linear(spec.feature_dim, w)
         self.pos_embed = nn.Parameter(torch.randn(1, spec.num_tokens, w) * 0.02)
-        self.time_embed = nn.Parameter(torch.randn(2, w) * 0.02)  # [t, t + Delta]
+        segments = 3 if spec.teacher_input == "pair_and_difference" else 2
+        self.time_embed = nn.Parameter(torch.randn(segments, w) * 0.02)  # [t, t + Delta(, difference)]
         self.memory_norm = nn.LayerNorm(w)
         self.query = nn.Parameter(torch.randn(1, 1, w) * 0.02)
         heads = spec.resolved_teacher_heads
@@ -179,7 +199,10 @@ class InverseDynamicsTeacher(nn.Module):
         dt = self.in_proj.weight.dtype
         now = self.in_proj(h_t.to(dt)) + self.pos_embed + self.time_embed[0]
         fut = self.in_proj(h_future.to(dt)) + self.pos_embed + self.time_embed[1]
-        memory = self.memory_norm(torch.cat([now, fut], dim=1))
+        parts = [now, fut]
+        if self.spec.teacher_input == "pair_and_difference":
+            parts.append(self.in_proj((h_future - h_t).to(dt)) + self.pos_embed + self.time_embed[2])
+        memory = self.memory_norm(torch.cat(parts, dim=1))
         q = self.query.expand(h_t.shape[0], -1, -1)
         if self.read is None:
             for layer in self.layers:
@@ -317,6 +340,18 @@ def kl_standard_normal(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     return GaussianPosterior(mu, logvar).kl().mean()
 
 
+def kl_per_dimension(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """Batch mean of KL(q || N(0, 1)) per latent dimension: (d_z,)."""
+    return (0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar)).mean(0)
+
+
+def kl_penalty(mu: torch.Tensor, logvar: torch.Tensor, free_bits: float) -> torch.Tensor:
+    """The KL term that is penalised: per-dimension batch means below ``free_bits`` nats count
+    as ``free_bits`` (no gradient there), summed over dimensions."""
+    per_dim = kl_per_dimension(mu, logvar)
+    return per_dim.clamp_min(free_bits).sum() if free_bits > 0 else per_dim.sum()
+
+
 def masked_state_l2(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Squared error averaged over valid (sample, dimension) entries; 0 when none is valid."""
     if pred.shape != target.shape or mask.shape != pred.shape:
@@ -338,7 +373,9 @@ def stage1_loss(
     logvar: torch.Tensor,
     spec: WorldModelSpec,
 ) -> dict[str, torch.Tensor]:
-    """{"future", "state", "kl", "total"} of Eq. (stage 1)."""
+    """{"future", "state", "kl", "total"} of Eq. (stage 1). ``future`` is SmoothL1 (beta
+    ``smooth_l1_beta``) over every feature element; ``kl`` is the plain KL (summed over
+    dimensions, batch mean) whatever ``kl_free_bits`` is; ``total`` uses the free-bits KL."""
     future_loss = F.smooth_l1_loss(pred_future.float(), future.float(), beta=spec.smooth_l1_beta)
     if pred_delta_s is None:
         state_loss = future_loss.new_zeros(())
@@ -348,7 +385,8 @@ def stage1_loss(
         mask = torch.ones_like(delta_s, dtype=torch.bool) if state_mask is None else state_mask
         state_loss = masked_state_l2(pred_delta_s.float(), delta_s.float(), mask)
     kl = kl_standard_normal(mu.float(), logvar.float())
-    total = future_loss + spec.lambda_state * state_loss + spec.beta_kl * kl
+    penalty = kl_penalty(mu.float(), logvar.float(), spec.kl_free_bits) if spec.kl_free_bits > 0 else kl
+    total = future_loss + spec.lambda_state * state_loss + spec.beta_kl * penalty
     return {"future": future_loss, "state": state_loss, "kl": kl, "total": total}
 
 
