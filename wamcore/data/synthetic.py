@@ -49,9 +49,11 @@ def synthetic_episode(length: int, image_size: int = 64, seed: int = 0) -> dict[
 
 def build_synthetic_dataset(root: str | Path, lengths: Sequence[int] = (24, 32, 40), image_size: int = 64,
                             fps: int = 10, seed: int = 0, video_codec: str = DEFAULT_ENCODER,
-                            tasks: Sequence[str] = SYNTHETIC_TASKS) -> Path:
-    """Write a small real LeRobot v3.0 dataset (one episode per length) and finalize it."""
-    writer = LeRobotWriter(root, fps=fps, features=libero_features(image_size), robot_type="synthetic",
+                            tasks: Sequence[str] = SYNTHETIC_TASKS, camera_dtype: str = "video") -> Path:
+    """Write a small real LeRobot v3.0 dataset (one episode per length) and finalize it.
+    ``camera_dtype="image"`` stores the cameras as lossless PNG frames instead of video."""
+    writer = LeRobotWriter(root, fps=fps, features=libero_features(image_size, camera_dtype=camera_dtype),
+                           robot_type="synthetic",
                            video_codec=video_codec, resume=False)
     for i, n in enumerate(lengths):
         writer.add_episode(synthetic_episode(n, image_size, seed=seed * 1000 + i), task=tasks[i % len(tasks)],
