@@ -224,3 +224,26 @@ def test_pure_bf16_modules_run():
     assert torch.isfinite(dec(h, torch.randn(2, 8))).all()
     mapper = LatentMapper(LatentMapperSpec(core_width=48, heads=4)).to(torch.bfloat16)
     assert mapper(torch.randn(2, 8, 48)).shape == (2, 32)
+
+
+def test_sample_temperature_scales_the_start_and_zero_makes_chunks_deterministic():
+    spec = _spec()
+    model = FlowDiTExpert(spec).eval()
+    _randomise(model)
+    ctx, vis, state = _inputs(spec)
+    g = lambda s: torch.Generator().manual_seed(s)  # noqa: E731
+    # temperature 1 (default): different noise seeds give different chunks
+    a, b = model.sample(ctx, vis, state, generator=g(1)), model.sample(ctx, vis, state, generator=g(2))
+    assert (a - b).abs().max() > 1e-3
+    cold = FlowDiTExpert(spec.model_copy(update={"sample_temperature": 0.0})).eval()
+    cold.load_state_dict(model.state_dict())
+    c1, c2 = cold.sample(ctx, vis, state, generator=g(1)), cold.sample(ctx, vis, state, generator=g(2))
+    torch.testing.assert_close(c1, c2)
+    torch.testing.assert_close(c1, model.sample(ctx, vis, state, noise=torch.zeros(2, 10, 7)))
+    torch.testing.assert_close(c1, cold.sample(ctx, vis, state, generator=g(1), fast=False), atol=1e-5, rtol=1e-5)
+    half = FlowDiTExpert(spec.model_copy(update={"sample_temperature": 0.5})).eval()
+    half.load_state_dict(model.state_dict())
+    noise = torch.randn(2, 10, 7, generator=g(3))
+    torch.testing.assert_close(half.sample(ctx, vis, state, noise=noise), model.sample(ctx, vis, state, noise=0.5 * noise))
+    with pytest.raises(ValueError, match="sample_temperature"):
+        _spec(sample_temperature=1.5)

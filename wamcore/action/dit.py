@@ -276,7 +276,7 @@ class FlowDiTExpert(nn.Module):
         elif tuple(noise.shape) != (b, s.horizon, s.action_dim):
             raise ValueError(f"noise must have shape ({b}, {s.horizon}, {s.action_dim}), got {tuple(noise.shape)}")
         grid = flow.time_grid(steps, s.noise_at, device=context.device)
-        noise = noise.float()
+        noise = noise.float() * s.sample_temperature if s.sample_temperature != 1.0 else noise.float()
         if fast:
             with torch.inference_mode():
                 cache = self.prepare_condition(context, visual, state, context_mask)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import NonNegativeInt, PositiveFloat, PositiveInt, model_validator
+from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt, model_validator
 
 from wamcore.specs import StrictModel
 
@@ -34,6 +34,9 @@ class FlowExpertSpec(StrictModel):
     state_dim: NonNegativeInt = 0
     time_embed_dim: PositiveInt = 256
     num_integration_steps: PositiveInt = 10
+    #: inference only: the starting noise is scaled by this (1: the trained distribution; 0: a
+    #: deterministic chunk from the zero start, no sampling noise between calls)
+    sample_temperature: float = Field(default=1.0, ge=0.0, le=1.0)
     noise_at: Literal["t0", "t1"] = "t0"
     time_sampling: Literal["uniform", "beta"] = "uniform"
     time_beta_alpha: PositiveFloat = 1.5

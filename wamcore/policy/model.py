@@ -141,7 +141,7 @@ class WorldActionPolicy(nn.Module):
             _, h_t, h_hat = self.subgoal(out, obs.images[MAIN_VIEW])
             return self.expert(x, t, out.flow_states.float(), self.expert_visual(h_t, h_hat), self._state(state))
 
-        return flow.euler_integrate(velocity, noise.float(), grid)
+        return flow.euler_integrate(velocity, noise.float() * spec.sample_temperature, grid)
 
     @torch.no_grad()
     def trace(self, obs: CanonicalBatch, state: torch.Tensor | None, noise: torch.Tensor | None = None,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, PositiveFloat, PositiveInt, ValidationError, model_validator
+from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt, ValidationError, model_validator
 
 from wamcore.errors import invalid_message
 from wamcore.policy.config import ConfigError, PolicyConfig, read_config_file
@@ -63,6 +63,21 @@ class HealthSpec(StrictModel):
     allow_collapsed_latent: bool = False
 
 
+class AugmentSpec(StrictModel):
+    """Stage-2 image augmentation, at training time only (inference never sees it). Stage 1
+    trains on cached frozen features, so it has none."""
+
+    #: random shift (DrQ): pad every view by this many pixels (edge replicated) and crop back
+    #: at a random offset per sample; the main view's future frame gets the same offset
+    random_shift: NonNegativeInt = 0
+    #: brightness and contrast each scaled by a factor drawn from [1 - j, 1 + j] per sample
+    color_jitter: float = Field(default=0.0, ge=0.0, lt=1.0)
+
+    @property
+    def enabled(self) -> bool:
+        return self.random_shift > 0 or self.color_jitter > 0
+
+
 class TrainSpec(StrictModel):
     steps: PositiveInt = 1000
     #: global batch (split evenly across ranks)
@@ -84,6 +99,7 @@ class TrainSpec(StrictModel):
     #: config_changes.jsonl); otherwise such a resume is an error naming the fields
     allow_config_change: bool = False
     health: HealthSpec = HealthSpec()
+    augment: AugmentSpec = AugmentSpec()
 
 
 class RunConfig(StrictModel):

@@ -208,7 +208,9 @@ class Stage1Runner:
             mask = torch.ones_like(delta, dtype=torch.bool)
             pred_ds = model.world.state_head(s_t, z)
         parts = stage1_loss(pred, h_f, pred_ds, delta, mask, post.mu, post.logvar, model.world.spec)
-        return {"loss": parts["total"], "future": parts["future"], "state": parts["state"], "kl": parts["kl"]}
+        # logged under what they compute (the future term is SmoothL1, not an MSE)
+        return {"loss": parts["total"], "future_smooth_l1": parts["future"], "state_mse": parts["state"],
+                "kl": parts["kl"]}
 
     def normalization(self, model: Stage1Model) -> dict | None:
         return model.normalizer.to_json() if model.normalizer is not None else None
@@ -341,11 +343,49 @@ def load_stage1_world(policy: WorldActionPolicy, path: str | Path) -> None:
                                   "from this policy's vision encoder")
 
 
+def shift_images(images: torch.Tensor, offsets: torch.Tensor, pad: int) -> torch.Tensor:
+    """Each (H, W, 3) uint8 image padded by ``pad`` pixels (edge replicated) and cropped back at
+    its (dy, dx) offset in [0, 2 pad]: the content moves by (pad - dy, pad - dx) pixels."""
+    x = images.permute(0, 3, 1, 2).float()
+    h, w = x.shape[-2:]
+    x = torch.nn.functional.pad(x, (pad, pad, pad, pad), mode="replicate")
+    out = torch.stack([x[i, :, int(dy):int(dy) + h, int(dx):int(dx) + w] for i, (dy, dx) in enumerate(offsets)])
+    return out.permute(0, 2, 3, 1).round().clamp(0, 255).to(images.dtype)
+
+
+def jitter_images(images: torch.Tensor, factors: torch.Tensor) -> torch.Tensor:
+    """Brightness then contrast (around each image's mean) scaled per sample by factors (B, 2)."""
+    x = images.float() * factors[:, 0].view(-1, 1, 1, 1).to(images.device)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * factors[:, 1].view(-1, 1, 1, 1).to(images.device) + mean
+    return x.round().clamp(0, 255).to(images.dtype)
+
+
+def augment_batch(s2: Stage2Batch, aug, shift_u: torch.Tensor, jitter_u: torch.Tensor) -> Stage2Batch:
+    """The training-time augmentation of ``stage2.augment``, from uniform draws (B, 2) each: every
+    view gets the sample's shift and colour factors, the main view's future frame too (so the
+    subgoal target moves with the input)."""
+    from dataclasses import replace
+
+    images = dict(s2.obs.images)
+    future = s2.future_image
+    if aug.random_shift:
+        offsets = (shift_u * (2 * aug.random_shift + 1)).floor().long().clamp_max(2 * aug.random_shift)
+        images = {v: shift_images(x, offsets, aug.random_shift) for v, x in images.items()}
+        future = shift_images(future, offsets, aug.random_shift)
+    if aug.color_jitter:
+        factors = 1.0 + aug.color_jitter * (2.0 * jitter_u - 1.0)
+        images = {v: jitter_images(x, factors) for v, x in images.items()}
+        future = jitter_images(future, factors)
+    return replace(s2, obs=replace(s2.obs, images=images), future_image=future)
+
+
 class Stage2Runner:
     kind = "stage2"
 
     def __init__(self):
         self._datasets: tuple[Any, Any] | None = None
+        self._augment = None
         self.param_counts: dict | None = None
         self.observation: ObservationSpec | None = None
 
@@ -362,6 +402,11 @@ class Stage2Runner:
         if unread:
             raise SpecError(f"policy.views has {unread}, which adapter {run.policy.backbone.adapter!r} does not "
                             f"read (it reads {list(policy.adapter.supported_views)})")
+        if spec.augment.random_shift:
+            small = min(min(hw) for hw in self.observation.image_hw.values())
+            if 2 * spec.augment.random_shift >= small:
+                raise ConfigError(f"stage2.augment.random_shift={spec.augment.random_shift}: a shift must be below "
+                                  f"half the smallest image side ({small} px, data.image_size / the cameras)")
         if spec.init_from:
             load_stage1_world(policy, spec.init_from)
         self.param_counts = policy.apply_freeze()
@@ -376,6 +421,7 @@ class Stage2Runner:
                                               frames=frames)
         self._datasets = (make(train_eps), make(val_eps) if val_eps else None)
         self._val_eps = val_eps
+        self._augment = spec.augment
         return policy
 
     def health(self, model: WorldActionPolicy, step: int, spec: TrainSpec):
@@ -406,6 +452,7 @@ class Stage2Runner:
     def losses(self, model: WorldActionPolicy, batch: dict, noise: StepNoise) -> dict[str, torch.Tensor]:
         dev = next(model.expert.parameters()).device
         s2 = Stage2Batch.from_collated(batch, dev)
+        aug = self._augment
         e = model.config.expert
         n = model.config.loss.num_noise_samples
         b = s2.actions.shape[0]
@@ -413,6 +460,8 @@ class Stage2Runner:
         times = flow.sample_time(noise.global_batch * n, e.noise_at, e.time_sampling, e.time_beta_alpha,
                                  e.time_beta_beta, generator=noise.gen)
         t = times.view(noise.global_batch, n)[noise.rank * b : (noise.rank + 1) * b].reshape(-1).to(dev)
+        if aug is not None and aug.enabled:  # drawn after the flow noise: runs without it are unchanged
+            s2 = augment_batch(s2, aug, noise.uniform(2), noise.uniform(2))
         # divide by the global number of valid futures (per rank), so DDP's mean is the global batch's
         count = s2.future_valid.sum().to(torch.float64)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
