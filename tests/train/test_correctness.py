@@ -221,6 +221,24 @@ def test_resume_with_another_config_is_refused_naming_the_fields(synthetic_datas
     assert json.loads((tmp_path / "stage2" / "run_config.json").read_text()) == changed.model_dump(mode="json")
 
 
+def test_allowed_optimiser_change_is_applied_on_resume(synthetic_dataset, run_factory, tmp_path):
+    # the saved optimiser state must not bring back the saved lr, weight decay, betas and eps
+    run = run_factory(synthetic_dataset, tmp_path, stage2={"steps": 4})
+    train(run, Stage2Runner(), progress=False, stop_after=2)
+    new = {"lr_backbone": 2e-3, "lr_expert": 1e-3, "lr_world": 4e-3, "lr_mapper": 5e-3, "weight_decay": 0.2,
+           "betas": [0.8, 0.9], "eps": 1e-6}
+    changed = run_factory(synthetic_dataset, tmp_path, stage2={"steps": 4, "optim": new})
+    train(changed, Stage2Runner(), progress=False, allow_config_change=True)
+    side = json.loads((tmp_path / "stage2" / "checkpoints" / "step-00000004" / "optimizer.json").read_text())
+    want_lr = {"adapter": 2e-3, "expert": 1e-3, "world": 4e-3, "mapper": 5e-3}
+    assert {g["name"] for g in side["param_groups"]} <= set(want_lr) and side["param_groups"]
+    for g in side["param_groups"]:
+        assert g["base_lr"] == g["lr"] == want_lr[g["name"]], g["name"]
+        assert (g["weight_decay"], list(g["betas"]), g["eps"]) == (0.2, [0.8, 0.9], 1e-6), g["name"]
+    rows = [json.loads(x) for x in (tmp_path / "stage2" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["lr"] for r in rows if r["step"] > 2] == [want_lr[side["param_groups"][0]["name"]]] * 2
+
+
 def test_resume_override_from_the_cli_and_the_config(synthetic_dataset, run_factory, tmp_path, capsys):
     run = run_factory(synthetic_dataset, tmp_path, stage2={"steps": 3, "checkpoint_every": 1})
     train(run, Stage2Runner(), progress=False, stop_after=1)

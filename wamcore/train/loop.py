@@ -258,7 +258,12 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         g["base_lr"] = g["lr"]
     trainable = [p for g in masters.groups for p in g["params"]]
     if existing:
+        # the saved state brings the saved hyper-parameters; this config's (lr, betas, eps,
+        # weight decay: the same unless a change was allowed) replace them
+        fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
         saved_masters = load_optimizer(opt, existing[-1], index_names)
+        for g, hyper in zip(opt.param_groups, fresh):
+            g.update(hyper)
         masters.load(saved_masters, str(existing[-1] / "optimizer.safetensors"))
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
