@@ -207,12 +207,15 @@ class Normalizer:
     clipped, so unnormalise is an exact inverse); identity: x.
     """
 
-    def __init__(self, mode: NormMode, stats: Mapping[str, NormStats], eps: float = 1e-6):
+    def __init__(self, mode: NormMode, stats: Mapping[str, NormStats], eps: float = 1e-6,
+                 episodes: Iterable[int] | None = None):
         if mode not in MODES:
             raise NormalizationError(f"mode: expected one of {MODES}, got {mode!r}")
         self.mode: str = mode
         self.stats: dict[str, NormStats] = dict(stats)
         self.eps = float(eps)
+        #: the dataset episodes the stats were computed over (None: not recorded)
+        self.episodes: list[int] | None = None if episodes is None else [int(e) for e in episodes]
 
     def _get(self, key: str, x) -> NormStats:
         st = self.stats.get(key)
@@ -257,13 +260,16 @@ class Normalizer:
     # ------------------------------------------------------------------ files
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out = {
             "format": NORMALIZER_FORMAT,
             "version": NORMALIZER_VERSION,
             "mode": self.mode,
             "eps": self.eps,
             "features": {k: s.to_json() for k, s in sorted(self.stats.items())},
         }
+        if self.episodes is not None:
+            out["episodes"] = list(self.episodes)
+        return out
 
     def save(self, path: str | Path) -> None:
         atomic_write_text(Path(path), json.dumps(self.to_json(), indent=2))
@@ -278,7 +284,7 @@ class Normalizer:
             if k not in d:
                 raise NormalizationError(f"{source}: missing field {k!r}")
         stats = {k: NormStats.from_json(k, v) for k, v in d["features"].items()}
-        return cls(d["mode"], stats, eps=float(d.get("eps", 1e-6)))
+        return cls(d["mode"], stats, eps=float(d.get("eps", 1e-6)), episodes=d.get("episodes"))
 
     @classmethod
     def load(cls, path: str | Path, require: Iterable[str] = ()) -> "Normalizer":

@@ -11,7 +11,7 @@ from torch import nn
 from wamcore.action import flow
 from wamcore.adapter import MAIN_VIEW
 from wamcore.data.lerobot import DatasetError, LeRobotDataset, camera_hw
-from wamcore.data.normalize import Normalizer, check_stats_match
+from wamcore.data.normalize import Normalizer, check_stats_match, compute_stats
 from wamcore.data.windows import ChunkWindowDataset, DecodedFrames, FramePairDataset, WindowConfig
 from wamcore.policy.config import ConfigError, ObservationSpec, PolicyConfig
 from wamcore.policy.model import Stage2Batch, WorldActionPolicy
@@ -51,8 +51,8 @@ def check_data_fits(policy: PolicyConfig, ds: LeRobotDataset) -> None:
 def observation_contract(policy: PolicyConfig, data: DataSpec, ds: LeRobotDataset,
                          views: dict[str, str] | None = None) -> ObservationSpec:
     """What a run feeds the policy (``views``: all of ``policy.views`` by default). Every view
-    must be a camera of the dataset, and the statistics of every normalised feature must be
-    in meta/stats.json: else an error naming what is missing."""
+    must be a camera of the dataset: else an error naming what is missing. (The statistics of
+    the normalised features are computed over the training episodes: :func:`dataset_normalizer`.)"""
     info = Path(ds.root) / "meta" / "info.json"
     views = dict(policy.views if views is None else views)
     missing = {v: k for v, k in views.items() if k not in ds.camera_keys}
@@ -62,10 +62,6 @@ def observation_contract(policy: PolicyConfig, data: DataSpec, ds: LeRobotDatase
                            + f" (it has {ds.camera_keys}); record them or remove the view(s) from policy.views")
     a = policy.action
     keys = [a.action_key] + ([a.state_key] if a.state_dim else [])
-    lacking = [k for k in keys if k not in ds.stats]
-    if lacking:
-        raise DatasetError(f"{Path(ds.root) / 'meta' / 'stats.json'}: no statistics for {lacking} "
-                           f"(action.normalization={a.normalization!r} needs them)")
     size = data.image_size
     hw = {v: (size, size) if size else camera_hw(k, ds.features[k], str(info)) for v, k in views.items()}
     return ObservationSpec(views=views, image_hw=hw, resize="bilinear_square" if size else "none",
@@ -89,11 +85,13 @@ def split_episodes(ds: LeRobotDataset, val: int) -> tuple[list[int], list[int]]:
     return ids[: n - val], ids[n - val:]
 
 
-def dataset_normalizer(policy: PolicyConfig, ds: LeRobotDataset) -> Normalizer:
-    stats = ds.stats
+def dataset_normalizer(policy: PolicyConfig, ds: LeRobotDataset, episodes: list[int]) -> Normalizer:
+    """Action (and state) statistics over ``episodes`` (the training split: held-out episodes
+    stay out of what the policy is normalised by), recorded with the normaliser."""
     keys = [policy.action.action_key] + ([policy.action.state_key] if policy.action.state_dim else [])
-    check_stats_match({k: stats[k] for k in keys}, ds.features)
-    return Normalizer(policy.action.normalization, {k: stats[k] for k in keys})
+    stats = compute_stats(ds, keys, episodes)
+    check_stats_match(stats, ds.features)
+    return Normalizer(policy.action.normalization, stats, episodes=episodes)
 
 
 # --------------------------------------------------------------------------- stage 1
@@ -148,7 +146,7 @@ class Stage1Runner:
         views = {MAIN_VIEW: run.policy.views[MAIN_VIEW]}
         frames = frame_source(run, ds, views.values())
         self.observation = observation_contract(run.policy, run.data, ds, views)
-        model.normalizer = dataset_normalizer(run.policy, ds)
+        model.normalizer = dataset_normalizer(run.policy, ds, split_episodes(ds, run.data.val_episodes)[0])
         if run.data.feature_cache:
             # every input of the features is in the key: encoder, size and resize, camera, data
             key = feature_key(encoder_fingerprint(model.encoder), image_size=run.data.image_size,
@@ -248,7 +246,7 @@ class Stage2Runner:
         if spec.init_from:
             load_stage1_world(policy, spec.init_from)
         self.param_counts = policy.apply_freeze()
-        policy.normalizer = dataset_normalizer(run.policy, ds)
+        policy.normalizer = dataset_normalizer(run.policy, ds, split_episodes(ds, run.data.val_episodes)[0])
         views = dict(self.observation.views)
         a = run.policy.action
         window = WindowConfig(horizon=a.horizon, delta=run.data.delta, views=views, image_size=run.data.image_size,
