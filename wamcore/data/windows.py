@@ -100,20 +100,22 @@ def _resize(img: np.ndarray, size: int | None) -> np.ndarray:
 class DecodedFrames:
     """Every frame of some cameras of a dataset, decoded once and resized to ``image_size``.
 
-    One ``.npy`` per camera under ``folder``, named by a digest of the dataset (its info and
-    episode table), the camera and the size, written atomically and opened memory-mapped; a
-    changed dataset gets a new file. ``video_frames(key, ep, idx)`` answers like the dataset's.
+    One ``.npy`` per camera under ``folder``, named by a digest of the dataset's contents (the
+    fingerprint the feature cache uses: every meta file, and the size and modification time of
+    every data and video file), the camera and the size, written atomically and opened
+    memory-mapped; a changed or re-recorded dataset gets a new file. ``video_frames(key, ep,
+    idx)`` answers like the dataset's.
     """
 
     def __init__(self, dataset: LeRobotDataset, keys: Sequence[str], folder: str | Path,
                  image_size: int | None = None):
         import hashlib
-        import json
+
+        from wamcore.vision.cache import dataset_fingerprint
 
         self.ds, self.image_size, self.folder = dataset, image_size, Path(folder)
         root = Path(dataset.root)
-        ident = (root / "meta" / "info.json").read_bytes() + json.dumps(
-            [[e["index"], e["length"], e.get("key")] for e in dataset.episodes]).encode()
+        ident = dataset_fingerprint(root).encode()
         self._arrays: dict[str, np.ndarray] = {}
         for key in keys:
             if key not in dataset.camera_keys:

@@ -236,6 +236,10 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
     if existing:
         ckpt = open_checkpoint(existing[-1], kind=runner.kind)
         saved = {k: ckpt.meta.get(k) for k in configs}
+        if saved["dataset"] is None:  # saved before checkpoints recorded the dataset: unknown, not a change
+            logger.warning("%s records no dataset fingerprint; cannot tell whether %s changed since",
+                           ckpt.path / "config.json", run.data.dataset)
+            saved["dataset"] = configs["dataset"]
         changes = config_changes(saved, configs)
         if changes and not (allow_config_change or spec.allow_config_change):
             listed = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in ((k, *v) for k, v in list(changes.items())[:8]))
@@ -330,13 +334,17 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
 
 def _configs(run: RunConfig, runner: StageRunner, spec: TrainSpec) -> dict:
     """What a checkpoint records: the policy with the observation contract the runner fixed
-    from the data, the data spec and this stage's train spec."""
+    from the data, the data spec, the dataset's contents (its fingerprint: a re-recorded
+    dataset at the same path is a change) and this stage's train spec."""
+    from wamcore.vision.cache import dataset_fingerprint
+
     policy = run.policy
     observation = getattr(runner, "observation", None)
     if observation is not None:
         policy = policy.model_copy(update={"observation": observation})
         policy._check_observation(observation)
     return {"policy": policy.model_dump(mode="json"), "data": run.data.model_dump(mode="json"),
+            "dataset": {"fingerprint": dataset_fingerprint(run.data.dataset)},
             "train": spec.model_dump(mode="json")}
 
 

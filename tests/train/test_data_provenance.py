@@ -1,7 +1,9 @@
-"""Held out means held out: the normalisation statistics come from the training episodes only,
-say which they are, and are what the exported policy unnormalises with."""
+"""What training read is what it records. The normalisation statistics come from the training
+episodes only, say which they are, and are what the exported policy unnormalises with; a
+dataset re-recorded at the same path is a new dataset to the frame cache and to resume."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -53,3 +55,49 @@ def test_statistics_come_from_the_training_episodes_only(shifted_val, run_factor
     lp = load_policy(out)
     assert lp.normalizer.episodes == [0, 1]
     np.testing.assert_array_equal(lp.normalizer.stats["action"].mean, np.asarray(saved["features"]["action"]["mean"]))
+
+
+# --------------------------------------------------------------------------- a re-recorded dataset
+
+
+def _record(root, offset: float):
+    """Two episodes of fixed lengths; ``offset`` changes every pixel, action and state, not the lengths."""
+    shutil.rmtree(root, ignore_errors=True)
+    w = LeRobotWriter(root, fps=20, features=libero_features(32), robot_type="synthetic", resume=False)
+    for i, n in enumerate((24, 28)):
+        ep = synthetic_episode(n, 32, seed=i)
+        for cam in ("observation.images.image", "observation.images.wrist_image"):
+            ep[cam] = (255 - ep[cam]) if offset else ep[cam]
+        ep["action"] = np.clip(ep["action"] + offset, -1, 1).astype(np.float32)
+        ep["observation.state"] = (ep["observation.state"] + offset).astype(np.float32)
+        w.add_episode(ep, task="push the disc", key=f"synthetic/{i}")
+    return w.finalize()
+
+
+def test_frame_cache_misses_after_the_dataset_is_re_recorded(tmp_path):
+    from wamcore.data.lerobot import LIBERO_MAIN
+    from wamcore.data.windows import DecodedFrames
+
+    root = _record(tmp_path / "ds", 0.0)
+    first = DecodedFrames(LeRobotDataset(root), [LIBERO_MAIN], tmp_path / "fc")
+    old = first.video_frames(LIBERO_MAIN, 1, np.arange(5))
+    again = _record(tmp_path / "ds", 0.5)  # same path, same lengths and keys, other contents
+    ds = LeRobotDataset(again)
+    cache = DecodedFrames(ds, [LIBERO_MAIN], tmp_path / "fc")
+    got = cache.video_frames(LIBERO_MAIN, 1, np.arange(5))
+    np.testing.assert_array_equal(got, ds.video_frames(LIBERO_MAIN, 1, np.arange(5)))
+    assert not np.array_equal(got, old) and len(list((tmp_path / "fc").glob("*.npy"))) == 2
+
+
+def test_resume_on_a_re_recorded_dataset_is_a_config_change(tmp_path, run_factory):
+    from wamcore.policy.config import ConfigError
+
+    root = _record(tmp_path / "ds", 0.0)
+    run = run_factory(root, tmp_path, stage2={"steps": 4})
+    train(run, Stage2Runner(), progress=False, stop_after=2)
+    _record(tmp_path / "ds", 0.5)
+    with pytest.raises(ConfigError, match=r"cannot resume.*dataset.fingerprint: '[0-9a-f]{64}' -> '[0-9a-f]{64}'"):
+        train(run, Stage2Runner(), progress=False)
+    assert train(run, Stage2Runner(), progress=False, allow_config_change=True).last_metrics["step"] == 4
+    (rec,) = [json.loads(x) for x in (tmp_path / "stage2" / "config_changes.jsonl").read_text().splitlines()]
+    assert list(rec["changed"]) == ["dataset.fingerprint"]
