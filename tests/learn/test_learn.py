@@ -104,18 +104,29 @@ def test_replay_through_resolve_policy_and_bad_refs(recording, tmp_path):
 # --------------------------------------------------------------------------- held-out check logic
 
 
-@settings(max_examples=50, deadline=None)
-@given(seed=st.integers(0, 10_000), shift=st.floats(0.0, 0.05))
-def test_coincidence_is_the_largest_object_displacement_under_tol(seed, shift):
+def _hits(seed: int, shift: float) -> list[str]:
     rng = np.random.default_rng(seed)
     ref = _placement(rng)
     moved = {n: list(v) for n, v in ref.items()}
-    name = OBJECTS[seed % 3]
-    moved[name][0] += shift
+    moved[OBJECTS[seed % 3]][0] += shift
     assert distance(moved, ref) == pytest.approx(shift, abs=1e-9)
     hits = coincidences([{"key": "k", "task": 0, "placement": moved}], {("libero_object", 0): [ref],
                                                                          ("libero_object", 1): [moved]}, tol=0.01)
-    assert [h["eval_key"] for h in hits] == (["libero_object/0/0"] if shift < 0.01 else [])
+    return [h["eval_key"] for h in hits]
+
+
+@settings(max_examples=50, deadline=None)
+@given(seed=st.integers(0, 10_000),
+       shift=st.floats(0.0, 0.05).filter(lambda s: abs(s - 0.01) > 2e-6))  # the boundary is tested below
+def test_coincidence_is_the_largest_object_displacement_within_tol(seed, shift):
+    assert _hits(seed, shift) == (["libero_object/0/0"] if shift < 0.01 else [])
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_coincidence_boundary_is_inclusive_at_the_micrometre(seed):
+    # x + 0.01 - x is 0.00999... or 0.01000...1 depending on x: the answer must not depend on it
+    assert _hits(seed, 0.01) == _hits(seed, 0.0100004) == ["libero_object/0/0"]
+    assert _hits(seed, 0.0099996) == ["libero_object/0/0"] and _hits(seed, 0.010002) == []
 
 
 def test_distance_needs_shared_objects():

@@ -31,8 +31,18 @@ from wamcore.specs import StrictModel
 PLACEMENT_STREAM = 0x57A3C0
 #: evaluation suites a recording must not coincide with (official init states)
 EVAL_SUITES = ("libero_object", "libero_object_swap")
-#: two placements coincide when every movable object is this close (metres, in x-y)
+#: two placements coincide when every movable object is within this distance (metres, in x-y),
+#: boundary included; distances are compared at COINCIDE_RESOLUTION, so float error in a
+#: displacement of exactly the tolerance (0.0099999...) cannot decide the answer either way
 COINCIDE_TOL = 0.01
+COINCIDE_RESOLUTION = 1e-6
+
+
+def coincide(d: float, tol: float = COINCIDE_TOL) -> bool:
+    """Whether a largest displacement ``d`` (:func:`distance`) is within ``tol``: ``d <= tol``
+    after rounding both to the micrometre."""
+    digits = 6  # log10(1 / COINCIDE_RESOLUTION)
+    return round(d, digits) <= round(tol, digits)
 
 
 class PlacementSpec(StrictModel):
@@ -259,7 +269,7 @@ def distance(a: dict[str, Sequence[float]], b: dict[str, Sequence[float]]) -> fl
 
 def coincidences(recorded: Sequence[dict[str, Any]], references: dict[tuple[str, int], list[dict]],
                  tol: float = COINCIDE_TOL) -> list[dict[str, Any]]:
-    """Recorded placements within ``tol`` of a reference placement of the same task.
+    """Recorded placements within ``tol`` (:func:`coincide`) of a reference placement of the same task.
 
     ``recorded``: dicts with ``key``, ``task`` and ``placement`` (object poses). ``references``:
     (suite, task) -> the poses of each official init state. Returns one row per coincidence."""
@@ -270,7 +280,7 @@ def coincidences(recorded: Sequence[dict[str, Any]], references: dict[tuple[str,
                 continue
             for i, ref in enumerate(states):
                 d = distance(ep["placement"], ref)
-                if d < tol:
+                if coincide(d, tol):
                     out.append({"key": ep["key"], "eval_key": f"{suite}/{task}/{i}", "distance_m": round(d, 5)})
     return out
 
