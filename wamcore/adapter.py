@@ -9,6 +9,7 @@ them through ``inputs_embeds``, hidden-size alignment, freeze groups and truncat
 from __future__ import annotations
 
 import fnmatch
+import logging
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Sequence
 
@@ -17,6 +18,8 @@ from torch import nn
 
 from wamcore.errors import WamcoreError
 from wamcore.specs import BackboneSpec, FreezeSpec, HiddenAlignment, QueryLayout, QuerySlices, SpecError
+
+logger = logging.getLogger(__name__)
 
 MAIN_VIEW = "main"
 WRIST_VIEW = "wrist"
@@ -134,8 +137,9 @@ class BackboneAdapter(nn.Module):
     latent_action_token: ClassVar[str] = "<|wam_latent_action|>"
     flow_token: ClassVar[str] = "<|wam_flow|>"
     #: what an instruction longer than ``spec.max_instruction_tokens`` gets: ``"truncate"``
-    #: keeps its first ``max_instruction_tokens`` tokens, ``"error"`` raises a BatchError
-    #: naming the limit (the contract checks the declared behaviour)
+    #: keeps its first ``max_instruction_tokens`` tokens (and logs a warning), ``"error"``
+    #: raises a BatchError naming the limit (the contract checks the declared behaviour);
+    #: ``spec.instruction_overflow`` overrides it per config
     instruction_overflow: ClassVar[str] = "truncate"
 
     def __init__(self, spec: BackboneSpec, layout: QueryLayout | None = None, core_width: int | None = None):
@@ -164,6 +168,30 @@ class BackboneAdapter(nn.Module):
         if isinstance(self.align, nn.Linear):
             self.align.to(dtype)
         self.latent_action_token_id, self.flow_token_id = self.register_placeholders()
+
+    # ------------------------------------------------------------------ instructions
+
+    @property
+    def overflow_mode(self) -> str:
+        """What an over-limit instruction gets: the config's ``instruction_overflow``, else the class's."""
+        return self.spec.instruction_overflow or type(self).instruction_overflow
+
+    def limit_instruction(self, ids: list[int], text: str) -> list[int]:
+        """``ids`` (the tokens of ``text``) within ``spec.max_instruction_tokens``: an error, or
+        its first tokens with a warning (once per instruction), as :attr:`overflow_mode` says."""
+        limit = self.spec.max_instruction_tokens
+        if len(ids) <= limit:
+            return list(ids)
+        if self.overflow_mode == "error":
+            raise BatchError(f"instruction {text!r} is {len(ids)} tokens, over backbone.max_instruction_tokens="
+                             f"{limit} (raise the limit, or set backbone.instruction_overflow: truncate)")
+        warned = self.__dict__.setdefault("_overflow_warned", set())
+        if text not in warned and len(warned) < 1000:
+            warned.add(text)
+            logger.warning("%s: instruction %r is %d tokens, over backbone.max_instruction_tokens=%d; the policy "
+                           "reads only its first %d (set backbone.instruction_overflow: error to refuse it)",
+                           self.name, text, len(ids), limit, limit)
+        return list(ids)[:limit]
 
     # ------------------------------------------------------------------ subclass duties
 

@@ -242,6 +242,9 @@ class BackboneSpec(StrictModel):
     alignment: Literal["auto", "identity", "linear"] = "auto"
     image_size: PositiveInt = 64
     max_instruction_tokens: PositiveInt = 96
+    #: an instruction longer than max_instruction_tokens: None does what the adapter declares
+    #: (``instruction_overflow``: the shipped ones truncate, with a warning), "error" raises
+    instruction_overflow: Literal["truncate", "error"] | None = None
 
     @model_validator(mode="after")
     def _one_source(self) -> "BackboneSpec":

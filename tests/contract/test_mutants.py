@@ -163,6 +163,14 @@ class IgnoresInstructionLimit(Qwen3VLAdapter):
         return list(self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"])
 
 
+class IgnoresOverflowConfig(Qwen3VLAdapter):
+    """Truncates on its own, silently, even where the config says instruction_overflow: error."""
+
+    def _instruction_ids(self, text):
+        ids = self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"]
+        return list(ids)[: self.spec.max_instruction_tokens]
+
+
 class ControlTokensAsMarkup(Qwen3VLAdapter):
     """Tokenizes user text with special tokens recognised: a typed "<|image_pad|>" becomes an image slot."""
 
@@ -445,6 +453,7 @@ CASES = [
     (TruncatesInstructionsEarly, "instruction", 11, "differ only in the last word"),
     (IgnoresInstructionLimit, "instruction", 11, "does not apply spec.max_instruction_tokens"),
     (ControlTokensAsMarkup, "instruction", 11, "split_special_tokens"),
+    (IgnoresOverflowConfig, "instruction", 11, "instruction_overflow='error' but an instruction longer"),
     (SwapsChannelsInPlace, "caller_batch", 12, "batch.images['main'] changed in place"),
     (PunctuatesInPlace, "caller_batch", 12, "batch.instructions changed"),
     (SharesQueryParameter, "query_parameters", 13, "'flow_queries' is not in named_parameters()"),

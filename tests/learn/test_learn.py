@@ -17,6 +17,7 @@ from wamcore.data.windows import ChunkWindowDataset, DecodedFrames, FramePairDat
 from wamcore.eval.placements import coincidences, distance
 from wamcore.eval.policies import ReplayPolicy, resolve_policy
 from wamcore.eval.spec import EvalSpec, get_preset, learn_spec, paper_spec, upstream_max_steps
+from wamcore.adapter import CanonicalBatch
 from wamcore.protocol import ObservationBatch
 
 INSTR = ("pick up the soup", "pick up the butter")
@@ -334,6 +335,48 @@ def test_cpu_preset_sits_between_tiny_and_paper():
         assert get(t) <= get(c) <= get(p)
     assert c.backbone.adapter == "qwen3vl" and c.condition_on_subgoal
     assert cpu_policy_config(condition_on_subgoal=False).condition_on_subgoal is False
+
+
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+
+@pytest.mark.parametrize("preset", ["tiny", "cpu"])
+def test_presets_read_every_libero_instruction_whole(preset, caplog):
+    from wamcore.eval.libero_env import _suite
+    from wamcore.plugins import build_adapter
+    from wamcore.policy.presets import cpu_policy_config, tiny_policy_config
+
+    cfg = (cpu_policy_config() if preset == "cpu" else tiny_policy_config("qwen3vl")).backbone
+    adapter = build_adapter(cfg)
+    texts = {_suite(s).get_task(i).language for s in LIBERO_SUITES for i in range(_suite(s).n_tasks)}
+    counts = {t: len(adapter.tokenizer(t, add_special_tokens=False)["input_ids"]) for t in texts}
+    longest = max(counts, key=counts.get)
+    assert counts[longest] == 88 and counts[longest] <= cfg.max_instruction_tokens, (longest, counts[longest])
+    with caplog.at_level("WARNING", logger="wamcore.adapter"):
+        ids = adapter.prepare(CanonicalBatch([longest], {"main": torch.zeros(1, 32, 32, 3, dtype=torch.uint8)}))
+    assert longest in adapter.tokenizer.decode(ids.input_ids[0]) and not caplog.records
+
+
+def test_instruction_overflow_warns_once_or_is_an_error_where_configured(caplog):
+    from wamcore.adapter import BatchError
+    from wamcore.plugins import build_adapter
+    from wamcore.specs import BackboneSpec
+
+    batch = CanonicalBatch(["pick up the alphabet soup and place it in the basket"] * 2,
+                           {"main": torch.zeros(2, 32, 32, 3, dtype=torch.uint8)})
+    adapter = build_adapter(BackboneSpec(adapter="qwen3vl", preset="tiny", max_instruction_tokens=32))
+    with caplog.at_level("WARNING", logger="wamcore.adapter"):
+        adapter.prepare(batch)
+        adapter.prepare(batch)
+    (rec,) = caplog.records  # once per instruction, not per call
+    assert "is 52 tokens, over backbone.max_instruction_tokens=32" in rec.getMessage()
+    assert "'pick up the alphabet soup and place it in the basket'" in rec.getMessage()
+    strict = build_adapter(BackboneSpec(adapter="qwen3vl", preset="tiny", max_instruction_tokens=32,
+                                        instruction_overflow="error"))
+    with pytest.raises(BatchError, match=r"52 tokens, over backbone.max_instruction_tokens=32"):
+        strict.prepare(batch)
+    fits = CanonicalBatch(["pick up the soup"], {"main": torch.zeros(1, 32, 32, 3, dtype=torch.uint8)})
+    assert strict.prepare(fits).input_ids.shape[0] == 1
 
 
 def test_recipe_config_ablation_differs_only_in_the_flag_and_folder(tmp_path):

@@ -58,7 +58,7 @@ class TransformersAdapter(BackboneAdapter):
     def _instruction_ids(self, text: str) -> list[int]:
         # user text never turns into control tokens (an "<image>" typed in it stays text)
         ids = self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"]
-        return list(ids)[: self.spec.max_instruction_tokens]
+        return self.limit_instruction(list(ids), text)
 
     def _query_ids(self) -> list[int]:
         la = [self.latent_action_token_id] * self.layout.num_latent_action

@@ -804,6 +804,20 @@ def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]
                                f"where a plain instruction gives {ref_counts[i]}: user text is tokenized with special "
                                "tokens recognised (tokenize it with split_special_tokens=True, or escape it)")
         _forward(adapter, batch)
+    # where the config says backbone.instruction_overflow: error, an over-limit instruction is refused
+    strict = _call("building the adapter", subject.build, max_instruction_tokens=small, instruction_overflow="error")
+    try:
+        _forward_raw(strict, BatchRecipe((texts[0],), views, 32, 40, 5, None).build())
+    except BatchError as exc:
+        if "max_instruction_tokens" not in str(exc):
+            raise _violate("instruction", f"an over-limit instruction raised {exc!r}, which does not name "
+                           "max_instruction_tokens") from exc
+    except Exception as exc:
+        raise _wrap(exc, "an over-limit instruction (backbone.instruction_overflow='error')") from exc
+    else:
+        raise _violate("instruction", f"backbone.instruction_overflow='error' but an instruction longer than "
+                       f"max_instruction_tokens={small} was accepted (limit instructions with "
+                       "BackboneAdapter.limit_instruction)")
     return {"control_strings": len(strings), "overflow": mode}
 
 

@@ -5,13 +5,20 @@ from __future__ import annotations
 
 from wamcore.policy.config import PolicyConfig
 
+#: instruction tokens the tiny and cpu presets read: the longest instruction of the LIBERO suites
+#: (libero_spatial, _object, _goal, _10, _90) is 88 byte-level tokens (libero_spatial task 4,
+#: "pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate");
+#: a longer one (some LIBERO-PRO variants) is truncated with a warning (tests/learn)
+LIBERO_INSTRUCTION_TOKENS = 96
+
 
 def tiny_policy_config(adapter: str = "qwen35", **overrides) -> PolicyConfig:
     """Real classes at test sizes, random weights: runs on a laptop CPU in seconds."""
     data = {
         "name": f"tiny-{adapter}",
         "core_width": 32,
-        "backbone": {"adapter": adapter, "preset": "tiny", "image_size": 32, "max_instruction_tokens": 48},
+        "backbone": {"adapter": adapter, "preset": "tiny", "image_size": 32,
+                     "max_instruction_tokens": LIBERO_INSTRUCTION_TOKENS},
         "vision": {"preset": "tiny", "image_size": 16},
         "world": {"feature_dim": 32, "num_tokens": 64, "width": 64, "depth": 2, "heads": 4, "teacher_depth": 1,
                   "state_hidden": 64},
@@ -40,7 +47,7 @@ def cpu_policy_config(adapter: str = "qwen3vl", **overrides) -> PolicyConfig:
         "name": f"cpu-{adapter}",
         "core_width": 128,
         "backbone": {"adapter": adapter, "preset": "tiny", "preset_hidden_size": 128, "image_size": 64,
-                     "max_instruction_tokens": 32},
+                     "max_instruction_tokens": LIBERO_INSTRUCTION_TOKENS},
         "vision": {"preset": "tiny", "preset_hidden_size": 64, "image_size": 24},
         "world": {"feature_dim": 64, "num_tokens": 144, "width": 128, "depth": 3, "heads": 4, "teacher_depth": 2,
                   "state_hidden": 128},
