@@ -18,6 +18,9 @@ class RecordingTeleportPolicy(TeleportPolicy):
         self.batches = []
         self.resets = []
 
+    def metadata(self):
+        return {**super().metadata(), "extra_fields": ["suite", "task", "episode"]}
+
     def reset(self, episode_ids):
         self.resets.append(list(episode_ids))
 
@@ -37,7 +40,8 @@ class FaultyPolicy(ZeroPolicy):
     """Episode 0: wrong action shape. Episode 1: its worker crashes. Episode 2: NaN. Others: zero."""
 
     def metadata(self):
-        return {**super().metadata(), "name": "faulty", "privileged_extractor": "libero_eval_helpers:crash_on_episode_1"}
+        return {**super().metadata(), "name": "faulty", "privileged_extractor": "libero_eval_helpers:crash_on_episode_1",
+                "extra_fields": ["episode"]}
 
     def predict(self, obs):
         out = super().predict(obs)
@@ -103,7 +107,8 @@ class KillingPolicy(ZeroPolicy):
 
     def metadata(self):
         return {**super().metadata(), "name": "killing", "privileged_extractor": "libero_eval_helpers:kill_self_once",
-                "privileged_extractor_kwargs": {"marker_dir": self.marker_dir, "points": self.worker_kills}}
+                "privileged_extractor_kwargs": {"marker_dir": self.marker_dir, "points": self.worker_kills},
+                "extra_fields": ["episode"]}
 
     def predict(self, obs):
         import multiprocessing as mp

@@ -122,3 +122,47 @@ def test_nothing_written_completely_is_lost_on_rerun(tmp_path_factory, n, note):
         w.close()
         assert read_records(folder) == whole + [r for r in recs if r["episode"] not in done], cut
         assert path.read_bytes().endswith(b"\n")
+
+
+# --------------------------------------------------------------------------- what a policy is given
+
+
+class _Recorder:
+    """Returns zeros and keeps every batch's ``extra``."""
+
+    def __init__(self, fields=None):
+        self.fields, self.seen = fields, []
+
+    def metadata(self):
+        return {"action_dim": 7, "horizon": 8, **({} if self.fields is None else {"extra_fields": self.fields})}
+
+    def reset(self, episode_ids):
+        pass
+
+    def predict(self, obs):
+        self.seen.append(dict(obs.extra))
+        return np.zeros((obs.batch_size, 8, 7), np.float32)
+
+
+def _waiting(n=2):
+    from wamcore.eval.runner import _Job, _Worker
+
+    jobs = [_Job(suite="libero_object_swap", task=3, task_name="pick_up_x", episode=i, max_steps=10) for i in range(n)]
+    obs = {"instruction": "pick up x", "images": {"main": np.zeros((8, 8, 3), np.uint8)},
+           "state": np.zeros(8, np.float32), "step": 0, "privileged": None}
+    return [_Worker(proc=None, conn=None, job=j, obs=dict(obs)) for j in jobs]
+
+
+def test_a_policy_gets_only_the_extra_fields_its_metadata_declares():
+    from wamcore.eval.runner import EvalInputError, _policy_step, requested_extra_fields
+
+    spec = paper_spec()
+    quiet = _Recorder()
+    sends = _policy_step(quiet, spec, _waiting(), [], record=None, extra_fields=requested_extra_fields(quiet.metadata()))
+    assert len(sends) == 2 and quiet.seen == [{}]  # no suite name, task, episode or seed
+    asks = _Recorder(["task", "episode"])
+    _policy_step(asks, spec, _waiting(), [], record=None, extra_fields=requested_extra_fields(asks.metadata()))
+    assert asks.seen == [{"task": [3, 3], "episode": [0, 1]}]
+    for bad, match in ((["suite", "placement"], r"names \['placement'\]"), ("suite", "expected a list")):
+        with pytest.raises(EvalInputError, match=match):
+            requested_extra_fields({"extra_fields": bad})

@@ -55,7 +55,7 @@ def test_teleported_goal_is_a_success_at_the_right_step(tmp_path):
     assert b0.steps.tolist() == [0] and b1.steps.tolist() == [4]
     assert b0.privileged == [{"object": "alphabet_soup_1", "container": "basket_1", "teleported": False}]
     assert b1.privileged[0]["teleported"] is True
-    assert b0.extra["suite"] == ["libero_object"] and b0.extra["task"] == [0] and b0.extra["episode"] == [0]
+    assert b0.extra == {"suite": ["libero_object"], "task": [0], "episode": [0]}  # what its metadata declares
     assert b0.instructions == ["pick up the alphabet soup and place it in the basket"]
     assert b0.images == {} and b0.state.shape == (1, 8) and b0.state.dtype == np.float32
 

@@ -30,6 +30,10 @@ from wamcore.protocol import ActionChunkPolicy, ObservationBatch
 logger = logging.getLogger(__name__)
 
 MAX_ATTEMPTS = 2  # a crashed worker's episode is retried once
+#: per-episode fields the harness can put in ``ObservationBatch.extra``; a policy gets only
+#: those its ``metadata()["extra_fields"]`` lists (none by default: the suite name alone
+#: would tell it which perturbation it faces)
+EXTRA_FIELDS = ("suite", "task", "task_name", "episode", "seed")
 RENDER_MODES = ("on_demand", "every_step")
 
 
@@ -227,6 +231,7 @@ def run_eval(
         for k in keys if k not in finished
     )
     extractor = meta.get("privileged_extractor")
+    extra_fields = requested_extra_fields(meta)
     video_dir = None
     if video:
         (out / "videos").mkdir(exist_ok=True)
@@ -330,7 +335,7 @@ def run_eval(
                     w.job, w.task_key = None, None  # rebuild the env: its state is unknown
             if not waiting:
                 continue
-            for w, chunk in _policy_step(policy, spec, waiting, new_ids, record):
+            for w, chunk in _policy_step(policy, spec, waiting, new_ids, record, extra_fields):
                 if not pool.send(w, ("act", chunk)):  # the worker died while the policy ran
                     lost(w)
     finally:
@@ -367,14 +372,30 @@ def _recorded(job: _Job, payload: dict, policy_status: str) -> RecordedEpisode:
     )
 
 
-def _policy_step(policy, spec: EvalSpec, waiting: list[_Worker], new_ids: list[str], record) -> list:
+def requested_extra_fields(meta: dict) -> tuple[str, ...]:
+    """The ``EXTRA_FIELDS`` a policy's metadata asks for (``"extra_fields"``); others are an error."""
+    asked = meta.get("extra_fields", ())
+    if isinstance(asked, str) or not all(isinstance(f, str) for f in asked):
+        raise EvalInputError(f"policy metadata extra_fields={asked!r}: expected a list of names from {EXTRA_FIELDS}")
+    unknown = sorted(set(asked) - set(EXTRA_FIELDS))
+    if unknown:
+        raise EvalInputError(f"policy metadata extra_fields names {unknown}; the harness gives {EXTRA_FIELDS}")
+    return tuple(f for f in EXTRA_FIELDS if f in asked)
+
+
+def _policy_step(policy, spec: EvalSpec, waiting: list[_Worker], new_ids: list[str], record,
+                 extra_fields: tuple[str, ...] = ()) -> list:
     """One batched ``predict`` for every waiting episode; bad output fails only the episodes it concerns.
+    ``extra`` holds only ``extra_fields`` (what the policy's metadata declares).
 
     Returns the (worker, action chunk) pairs to send.
     """
     obs = [w.obs for w in waiting]
     jobs = [w.job for w in waiting]
     views = list(obs[0]["images"])
+    every = {"suite": [j.suite for j in jobs], "task": [j.task for j in jobs],
+             "task_name": [j.task_name for j in jobs], "episode": [j.episode for j in jobs],
+             "seed": [spec.seed] * len(jobs)}
     batch = ObservationBatch(
         instructions=[o["instruction"] for o in obs],
         images={v: np.stack([o["images"][v] for o in obs]) for v in views},
@@ -382,9 +403,7 @@ def _policy_step(policy, spec: EvalSpec, waiting: list[_Worker], new_ids: list[s
         episode_ids=[j.episode_id for j in jobs],
         steps=np.array([o["step"] for o in obs], dtype=np.int64),
         privileged=[o["privileged"] for o in obs] if obs[0]["privileged"] is not None else None,
-        extra={"suite": [j.suite for j in jobs], "task": [j.task for j in jobs],
-               "task_name": [j.task_name for j in jobs], "episode": [j.episode for j in jobs],
-               "seed": [spec.seed] * len(jobs)},
+        extra={f: every[f] for f in extra_fields},
     )
     for w in waiting:
         w.obs = None
