@@ -3,6 +3,7 @@ cache, DataLoader workers, the subgoal ablation, honest inputs, the cpu preset a
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -283,28 +284,101 @@ def test_ablated_flow_loss_sends_no_gradient_to_the_world_decoder():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pol.expert.parameters())
 
 
-@settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 1000))
-def test_learned_policy_reads_only_images_state_and_instruction(seed):
-    """Privileged simulator state and the harness's extra fields never change the actions."""
+@functools.lru_cache(maxsize=1)
+def _perturbed_policy():
+    pol = _tiny_policy()
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(5)
+        for p in pol.parameters():
+            p.add_(0.2 * torch.randn(p.shape, generator=g))
+    return pol
+
+
+def _learned(cls=None):
+    """A LearnedPolicy whose weights all moved off their initial values (the expert's zero-initialised
+    output and gates included), so its actions can depend on whatever it reads."""
     from wamcore.data.normalize import NormStats, Normalizer
     from wamcore.policy.runtime import LearnedPolicy
 
-    pol = _tiny_policy()
+    pol = _perturbed_policy()
     stats = {k: NormStats(mean=np.zeros(d), std=np.ones(d), min=-np.ones(d), max=np.ones(d), q01=-np.ones(d),
                           q10=-np.ones(d), q50=np.zeros(d), q90=np.ones(d), q99=np.ones(d), count=1)
              for k, d in (("action", 7), ("observation.state", 8))}
-    lp = LearnedPolicy(pol, Normalizer("mean_std", stats))
-    assert "privileged_extractor" not in lp.metadata()  # so the harness never extracts any
+    return (cls or LearnedPolicy)(pol, Normalizer("mean_std", stats))
+
+
+def _check_reads_only_its_inputs(lp, seed: int) -> None:
+    """Images (each view), state and instruction change the actions; privileged state and the
+    harness's extra fields do not."""
     rng = np.random.default_rng(seed)
-    images = {v: rng.integers(0, 255, (1, 32, 32, 3), np.uint8) for v in ("main", "wrist")}
-    obs = ObservationBatch(instructions=["pick up the soup"], images=images,
-                           state=rng.normal(size=(1, 8)).astype(np.float32), episode_ids=["libero_object/0/0"],
-                           steps=np.array([0]))
-    base = lp.predict(obs)
-    obs.privileged = [{"object_poses": {"soup": rng.normal(size=4).tolist()}, "qpos": rng.normal(size=58)}]
-    obs.extra = {"suite": ["libero_object_swap"], "task": [int(rng.integers(10))], "episode": [int(rng.integers(50))]}
-    np.testing.assert_array_equal(lp.predict(obs), base)
+
+    def obs(**change):
+        images = {v: np.random.default_rng(seed).integers(0, 255, (1, 32, 32, 3), np.uint8) for v in ("main", "wrist")}
+        base = dict(instructions=["pick up the soup"], images=images,
+                    state=np.random.default_rng(seed + 1).normal(size=(1, 8)).astype(np.float32),
+                    episode_ids=["libero_object/0/0"], steps=np.array([0]))
+        return ObservationBatch(**{**base, **change})
+
+    ref = lp.predict(obs())
+    flipped = {v: 255 - obs().images[v] for v in ("main", "wrist")}
+    for name, o in (("main image", obs(images={**obs().images, "main": flipped["main"]})),
+                    ("wrist image", obs(images={**obs().images, "wrist": flipped["wrist"]})),
+                    ("state", obs(state=obs().state + 1.0)), ("instruction", obs(instructions=["pick up the milk"]))):
+        assert np.abs(lp.predict(o) - ref).max() > 1e-3, f"the actions ignore the {name}"
+    told = obs(privileged=[{"object_poses": {"soup": rng.normal(size=4).tolist()}, "qpos": rng.normal(size=58)}],
+               extra={"suite": ["libero_object_swap"], "task": [int(rng.integers(10))],
+                      "episode": [int(rng.integers(50))]})
+    np.testing.assert_array_equal(lp.predict(told), ref, err_msg="privileged state or extra fields changed the actions")
+
+
+def _cheating_policy_classes():
+    from wamcore.policy.runtime import LearnedPolicy
+
+    class ReadsPrivilegedPose(LearnedPolicy):
+        """Steers towards the target object's pose from simulator state."""
+
+        def predict(self, obs):
+            out = super().predict(obs)
+            for i, p in enumerate(obs.privileged or []):
+                out[i, :, :2] += np.asarray(p["object_poses"]["soup"][:2], np.float32)
+            return out
+
+    class ReadsSuiteName(LearnedPolicy):
+        """Behaves differently when the harness says the scene is perturbed."""
+
+        def predict(self, obs):
+            out = super().predict(obs)
+            return out * 0.5 if "libero_object_swap" in obs.extra.get("suite", []) else out
+
+    return ReadsPrivilegedPose, ReadsSuiteName
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_learned_policy_reads_only_images_state_and_instruction(seed):
+    """Privileged simulator state and the harness's extra fields never change the actions, of a
+    policy whose actions do depend on its images, state and instruction."""
+    lp = _learned()
+    assert "privileged_extractor" not in lp.metadata() and "extra_fields" not in lp.metadata()  # so none is given
+    _check_reads_only_its_inputs(lp, seed)
+
+
+@pytest.mark.parametrize("mutant", [0, 1], ids=["reads_privileged_pose", "reads_suite_name"])
+def test_the_honest_inputs_check_rejects_a_cheating_policy(mutant):
+    lp = _learned(_cheating_policy_classes()[mutant])
+    with pytest.raises(AssertionError, match="privileged state or extra fields changed the actions"):
+        _check_reads_only_its_inputs(lp, 3)
+
+
+def test_the_honest_inputs_check_rejects_a_policy_blind_to_its_inputs():
+    # the untrained policy: zero-initialised expert output, so its actions are its noise alone
+    from wamcore.data.normalize import NormStats, Normalizer
+    from wamcore.policy.runtime import LearnedPolicy
+
+    stats = {k: NormStats(mean=np.zeros(d), std=np.ones(d), min=-np.ones(d), max=np.ones(d), q01=-np.ones(d),
+                          q10=-np.ones(d), q50=np.zeros(d), q90=np.ones(d), q99=np.ones(d), count=1)
+             for k, d in (("action", 7), ("observation.state", 8))}
+    with pytest.raises(AssertionError, match="the actions ignore the main image"):
+        _check_reads_only_its_inputs(LearnedPolicy(_tiny_policy(), Normalizer("mean_std", stats)), 3)
 
 
 def test_training_samples_carry_only_camera_state_instruction_inputs(recording):
