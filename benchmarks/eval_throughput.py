@@ -7,10 +7,18 @@ interleaved, round after round, so a change of machine load falls on all of them
 Rates are steady state: from the first ``predict`` (every worker has its environment built
 and its first episode reset) to the last record; later resets are inside that window, as in a
 long run. Wall time with start-up is reported too. The learned policy reads images, so it
-has no cameras-off row. Every-step and on-demand runs of the same policy and worker count
-must give the same records (success, steps, final-state digest): ``same_outcomes``.
+has no cameras-off row. Each round draws the next trials of the task, so rounds add keys.
 
-    python benchmarks/eval_throughput.py --episodes-per-worker 2 --max-steps 48 --rounds 1 --ratio-rounds 1
+Every-step and on-demand runs of the same policy, worker count and round run the same keys and
+must give the same records (success, steps, final-state digest): ``same_outcomes``, counted over
+real pairs only (an on-demand episode against its every-step twin), with the number of distinct
+keys and of successes among them. A policy that never succeeds (the random tiny one) can hide a
+difference that only shows in when an episode ends, so an outcome check runs the scripted policy
+(privileged state, succeeds) on ``--outcome-episodes`` trials of ``--outcome-suite`` to the
+suite's step limit, both ways.
+
+    python benchmarks/eval_throughput.py --episodes-per-worker 2 --max-steps 48 --rounds 1 --ratio-rounds 1 \
+        --outcome-episodes 16
 """
 
 from __future__ import annotations
@@ -74,27 +82,46 @@ def learned_policy(horizon: int):
     return LearnedPolicy(WorldActionPolicy(cfg), norm, source="preset:tiny (random weights)")
 
 
-def _spec(args, cameras: bool, workers: int = 1):
+def _episodes(cfg: dict, args) -> int:
+    """Trials one measurement of ``cfg`` runs."""
+    return cfg.get("episodes", args.episodes_per_worker * cfg["workers"])
+
+
+def _spec(args, cameras: bool, workers: int = 1, cfg: dict | None = None, first: int = 0):
+    """Trials ``first .. first + n - 1`` of task 0 (``run_eval`` skips the ones before ``first``)."""
     from wamcore.eval.spec import SuiteSpec, paper_spec
 
+    cfg = cfg or {"workers": workers}
+    suite, max_steps = cfg.get("suite", args.suite), cfg.get("max_steps", args.max_steps)
     return paper_spec().model_copy(update={
-        "suites": (SuiteSpec(name=args.suite, tasks=(0,), max_steps=args.max_steps),),
-        "trials_per_task": args.episodes_per_worker * workers, "render_cameras": cameras, "render_size": args.render_size,
+        "suites": (SuiteSpec(name=suite, tasks=(0,), max_steps=max_steps),),
+        "trials_per_task": first + _episodes(cfg, args), "render_cameras": cameras, "render_size": args.render_size,
         "policy_image_size": min(224, args.render_size), "hard_reset": not args.soft_reset})
 
 
-def _measure(cfg: dict, args) -> dict:
-    from wamcore.eval.policies import ZeroPolicy
+def _policy(name: str, horizon: int):
+    from wamcore.eval.policies import ZeroPolicy, resolve_policy
+
+    if name == "zero":
+        return ZeroPolicy(horizon)
+    if name == "scripted":
+        return resolve_policy("scripted", horizon=horizon)
+    return learned_policy(horizon)
+
+
+def _measure(cfg: dict, args, round_index: int = 0) -> dict:
     from wamcore.eval.results import read_records
     from wamcore.eval.runner import run_eval
 
-    spec = _spec(args, cfg["cameras"] != "off", cfg["workers"])
-    inner = ZeroPolicy(spec.actions_per_chunk) if cfg["policy"] == "zero" else learned_policy(spec.actions_per_chunk)
-    policy = _Timed(inner)
+    first = round_index * _episodes(cfg, args)  # each round runs the next trials: new keys
+    spec = _spec(args, cfg["cameras"] != "off", cfg["workers"], cfg, first)
+    suite = spec.suites[0].name
+    policy = _Timed(_policy(cfg["policy"], spec.actions_per_chunk))
     render = "every_step" if cfg["cameras"] == "every_step" else "on_demand"
     with tempfile.TemporaryDirectory() as out:
         t0 = time.time()
-        run_eval(policy, spec, out, workers=cfg["workers"], progress=False, render=render)
+        run_eval(policy, spec, out, workers=cfg["workers"], progress=False, render=render,
+                 skip_keys={(suite, 0, e) for e in range(first)})
         t_end = time.time()
         recs = read_records(out)
         last = os.stat(Path(out) / "results.jsonl").st_mtime
@@ -109,6 +136,22 @@ def _measure(cfg: dict, args) -> dict:
             "predict_s": policy.predict_s, "predict_calls": policy.calls, "predict_rows": policy.rows,
             "outcomes": {f"{r['suite']}/{r['task']}/{r['episode']}": [r["success"], r["steps"], r["state_sha256"]]
                          for r in recs}}
+
+
+def outcome_pairs(configs: list[dict], acc: dict[int, list[dict]]) -> list[dict]:
+    """Every on-demand episode beside its every-step twin: the same configuration but the rendering,
+    the same round (so the same key). A key run in one of the two only is not a pair."""
+    out = []
+    for i, cfg in enumerate(configs):
+        if cfg["cameras"] != "on_demand":
+            continue
+        j = configs.index({**cfg, "cameras": "every_step"})
+        for lazy, every in zip(acc[i], acc[j]):
+            for key in sorted(set(lazy["outcomes"]) & set(every["outcomes"])):
+                a, b = lazy["outcomes"][key], every["outcomes"][key]
+                out.append({"config": json.dumps({k: v for k, v in cfg.items() if k != "cameras"}, sort_keys=True),
+                            "policy": cfg["policy"], "key": key, "same": a == b, "success": bool(a[0] and b[0])})
+    return out
 
 
 def _hours(h: float) -> str:
@@ -130,6 +173,11 @@ def main() -> None:
     ap.add_argument("--out", default="results/bench", help="folder for eval-throughput.json and .md")
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="intra-op threads of the policy process; more contend with the simulator workers")
+    ap.add_argument("--outcome-episodes", type=int, default=16,
+                    help="trials of the scripted-policy outcome check (0: none), on the most workers")
+    ap.add_argument("--outcome-suite", default="libero_object", help="suite of the outcome check (task 0)")
+    ap.add_argument("--outcome-max-steps", type=int, default=None,
+                    help="step limit of the outcome check (default: the paper spec's for the suite)")
     args = ap.parse_args()
 
     import torch
@@ -149,17 +197,25 @@ def main() -> None:
             pair = [{"policy": p, "cameras": c, "workers": w} for c in ("every_step", "on_demand")]
             configs += pair if k % 2 == 0 else pair[::-1]
     w_max = max(workers)
+    if args.outcome_episodes:
+        limit = args.outcome_max_steps or next((s.max_steps for s in paper_spec().suites
+                                                if s.name == args.outcome_suite), 280)
+        configs += [{"policy": "scripted", "cameras": c, "workers": w_max, "suite": args.outcome_suite,
+                     "max_steps": limit, "episodes": args.outcome_episodes} for c in ("every_step", "on_demand")]
+    timed = [i for i, c in enumerate(configs) if c["policy"] != "scripted"]
+    check = [i for i, c in enumerate(configs) if c["policy"] == "scripted"]
     head = [i for i, c in enumerate(configs) if c["policy"] == "learned" and c["workers"] == w_max]
     for rnd in range(args.rounds):
-        order += list(range(len(configs))) if rnd % 2 == 0 else list(range(len(configs)))[::-1]
+        order += timed if rnd % 2 == 0 else timed[::-1]
     for rnd in range(args.ratio_rounds):
         order += head[::-1] if (args.rounds + rnd) % 2 else head
+    order += check  # once each, after the timed rounds
     acc = {i: [] for i in range(len(configs))}
     loads = [os.getloadavg()]
     raw_path = Path(args.out) / "eval-throughput.raw.json"
     raw_path.parent.mkdir(parents=True, exist_ok=True)
     for n_done, i in enumerate(order):
-        m = _measure(configs[i], args)
+        m = _measure(configs[i], args, round_index=len(acc[i]))
         acc[i].append(m)
         loads.append(os.getloadavg())
         atomic_write_text(raw_path, json.dumps({"configs": configs, "acc": acc, "loads": loads}) + "\n")
@@ -171,8 +227,10 @@ def main() -> None:
         ms = acc[i]
         window, wall = sum(m["window_s"] for m in ms), sum(m["wall_s"] for m in ms)
         n = sum(m["episodes"] for m in ms)
-        rows.append({**cfg, "render_size": args.render_size, "rounds": len(ms), "episodes": n,
-                     "max_steps": args.max_steps, "window_s": round(window, 2), "wall_s": round(wall, 2),
+        rows.append({**cfg, "suite": cfg.get("suite", args.suite), "render_size": args.render_size, "rounds": len(ms),
+                     "episodes": n, "max_steps": cfg.get("max_steps", args.max_steps),
+                     "successes": sum(v[0] for m in ms for v in m["outcomes"].values()),
+                     "window_s": round(window, 2), "wall_s": round(wall, 2),
                      "episodes_per_hour": round(3600 * n / window, 1),
                      "episodes_per_hour_with_startup": round(3600 * n / wall, 1),
                      "sim_steps_per_s": round(sum(m["window_sim_steps"] for m in ms) / window, 2),
@@ -183,16 +241,17 @@ def main() -> None:
     def row(policy, cameras, w):
         return next(r for r in rows if (r["policy"], r["cameras"], r["workers"]) == (policy, cameras, w))
 
-    # same keys, same outcomes: every-step vs on-demand (per policy and worker count) and across rounds
-    same, checked = True, 0
-    for i, cfg in enumerate(configs):
-        if cfg["cameras"] != "on_demand":
-            continue
-        j = configs.index({**cfg, "cameras": "every_step"})
-        ref = acc[j][0]["outcomes"]
-        for m in acc[i] + acc[j]:
-            same &= m["outcomes"] == ref
-            checked += len(ref)
+    # real pairs only: each on-demand episode against its every-step twin (same policy, workers, round: same key)
+    pairs = outcome_pairs(configs, acc)
+    same = all(p["same"] for p in pairs)
+    checked = len(pairs)
+    distinct = len({p["key"] for p in pairs})
+    successes = sum(p["success"] for p in pairs)
+    by_policy = {name: {"pairs": sum(p["policy"] == name for p in pairs),
+                        "distinct_keys": len({p["key"] for p in pairs if p["policy"] == name}),
+                        "successes": sum(p["success"] for p in pairs if p["policy"] == name),
+                        "differing": sorted({p["key"] for p in pairs if p["policy"] == name and not p["same"]})}
+                 for name in dict.fromkeys(p["policy"] for p in pairs)}
     lazy, every = row("learned", "on_demand", w_max), row("learned", "every_step", w_max)
     ratio = lazy["episodes_per_hour"] / every["episodes_per_hour"]
 
@@ -222,7 +281,10 @@ def main() -> None:
         "ratio_config": {"policy": "learned (tiny preset)", "workers": w_max, "render_size": args.render_size,
                          "measure": "episodes per hour, steady state"},
         "same_outcomes": bool(same),
-        "same_outcomes_checked_episodes": checked,
+        "same_outcomes_pairs": checked,
+        "same_outcomes_distinct_keys": distinct,
+        "same_outcomes_successes": successes,
+        "same_outcomes_by_policy": by_policy,
         "protocol_2000_episodes": {"worst_case_sim_steps": protocol_steps, "policy": "tiny preset (harness cost)",
                                    "workers": w_max, **protocol},
         "rows": rows,
@@ -245,8 +307,15 @@ def main() -> None:
         md.append(f"| {r['policy']} | {r['cameras']} | {r['workers']} | {r['episodes']} | {r['episodes_per_hour']:.0f} | "
                   f"{r['sim_steps_per_s']:.1f} | {r['predict_ms_per_call']:.1f} | {r['mean_batch']:.2f} | "
                   f"{r['episodes_per_hour_with_startup']:.0f} |")
+    if check:
+        c = configs[check[0]]
+        md += ["", f"The scripted rows are the outcome check ({c['suite']} task 0, {c['episodes']} trials, up to "
+                   f"{c['max_steps']} steps), not part of the timing rounds."]
+    per = "; ".join(f"{k}: {v['pairs']} pairs over {v['distinct_keys']} distinct keys, {v['successes']} successes"
+                    for k, v in by_policy.items())
     md += ["", f"ratio on-demand / every-step (learned, {w_max} workers, episodes/h): **{ratio:.2f}**; "
-               f"same outcomes (success, steps, final-state digest) on {checked} episode pairs: **{same}**", "",
+               f"same outcomes (success, steps, final-state digest) on-demand against every-step: **{same}** "
+               f"on {checked} episode pairs, {distinct} distinct keys, {successes} successes ({per})", "",
            f"Paper protocol, 2,000 episodes, worst case ({protocol_steps:,} simulator steps, every episode to its "
            f"max steps), {w_max} workers, tiny policy: every-step "
            f"{_hours(protocol['every_step']['hours_one_machine'])}, on-demand "
