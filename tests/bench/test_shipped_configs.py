@@ -115,13 +115,52 @@ def test_the_wheel_contains_the_shipped_configs(tmp_path):
     assert "wamcore/configs/__init__.py" in names
 
 
-def test_no_development_machine_path_in_code_tests_or_docs():
-    bad = ("/work/shared", "shared/configs", "../shared")
+#: paths of the development machine (spelled in parts, so this file does not name them itself)
+DEV_PATHS = ("/" + "work/", "/" + "root/", "/" + "home/", "shared" + "/configs", "../" + "shared", "/tmp/" + "pytest-")
+
+
+def _tracked_files() -> list[Path]:
+    """Every file git tracks (CI runs in a clone); outside a checkout, every file under the root."""
+    try:
+        out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+        return [ROOT / n for n in out.decode().split("\0") if n]
+    except (OSError, subprocess.CalledProcessError):
+        skip = {".git", ".venv", "runs", "__pycache__"}
+        return [p for p in ROOT.rglob("*") if p.is_file() and not skip & set(p.relative_to(ROOT).parts)]
+
+
+def dev_path_hits(files) -> list[str]:
     hits = []
-    for top in ("wamcore", "tests", "docs", "benchmarks", "adapters", "examples", "scripts"):
-        for path in (ROOT / top).rglob("*"):
-            if path.suffix not in (".py", ".md", ".yaml", ".toml", ".sh") or path == Path(__file__):
-                continue
-            text = path.read_text(errors="replace")
-            hits += [f"{path.relative_to(ROOT)}: {b}" for b in bad if b in text]
-    assert not hits, hits
+    for path in files:
+        data = path.read_bytes() if path.is_file() else b""
+        if b"\0" in data[:8192]:  # binary (parquet, safetensors, png, mp4)
+            continue
+        text = data.decode("utf-8", errors="replace")
+        hits += [f"{path.relative_to(ROOT)}: {b}" for b in DEV_PATHS if b in text]
+    return hits
+
+
+def test_no_development_machine_path_in_any_tracked_text_file():
+    """Code, tests, docs, the READMEs and every committed result (JSON included)."""
+    files = _tracked_files()
+    assert any(p.suffix == ".json" and "results" in p.parts for p in files)  # results are covered
+    assert not dev_path_hits(files), dev_path_hits(files)
+
+
+def test_the_path_guard_finds_a_path_in_a_result(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "x.json").write_text(json.dumps({"model": "/" + "work/shared" + "/configs/Qwen3.5-0.8B"}))
+    (tmp_path / "results" / "w.safetensors").write_bytes(b"\0\0/" + b"work/")  # binary: not text
+    assert dev_path_hits([tmp_path / "results" / "x.json", tmp_path / "results" / "w.safetensors"]) == [
+        f"results/x.json: {DEV_PATHS[0]}", f"results/x.json: {DEV_PATHS[3]}"]
+
+
+def test_a_benchmark_result_names_shipped_configs_by_their_package_path(tmp_path):
+    from wamcore.bench.latency import _portable, recorded_name
+
+    folder = str(shipped_config_folder("Qwen3.5-0.8B"))
+    assert recorded_name(folder) == "wamcore/configs/Qwen3.5-0.8B"
+    assert recorded_name(str(tmp_path)) == str(tmp_path)  # a folder the user gave stays as given
+    cfg = _portable({"backbone": {"model": folder}, "vision": {"model": None}})
+    assert cfg == {"backbone": {"model": "wamcore/configs/Qwen3.5-0.8B"}, "vision": {"model": None}}

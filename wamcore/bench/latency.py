@@ -21,7 +21,9 @@ from typing import Any, Callable, ContextManager, Literal
 import torch
 from pydantic import Field, PositiveInt, model_validator
 
-from wamcore.configs import PAPER_VISION_MODEL, adapter_config_folder, folder_name, shipped_config_folder
+from wamcore.configs import (
+    PAPER_VISION_MODEL, SHIPPED_CONFIGS_DIR, adapter_config_folder, folder_name, shipped_config_folder,
+)
 from wamcore.deprecation import rename_keys
 from wamcore.io import atomic_write_json, atomic_write_text
 from wamcore.specs import StrictModel
@@ -104,6 +106,24 @@ def _resolve_folder(given: str | None, name: str, configs_dir: str | None, flag:
     return path
 
 
+def recorded_name(folder: str) -> str:
+    """How a result names a config folder: ``wamcore/configs/NAME`` for a shipped one (the same on
+    every machine), else the folder as given."""
+    try:
+        rel = Path(folder).resolve().relative_to(SHIPPED_CONFIGS_DIR.resolve())
+    except ValueError:
+        return folder
+    return f"wamcore/configs/{rel.as_posix()}"
+
+
+def _portable(policy_config: dict) -> dict:
+    """``policy_config`` with its model folders as :func:`recorded_name` gives them."""
+    for section in ("backbone", "vision"):
+        if policy_config.get(section, {}).get("model"):
+            policy_config[section]["model"] = recorded_name(policy_config[section]["model"])
+    return policy_config
+
+
 def build_policy(spec: LatencyBenchSpec, configs_dir: str | None = None):
     """The policy of ``spec`` on its device in float32, and a description of its sources.
     Paper sizes: backbone and DINOv3 are their real architectures with random weights, from
@@ -124,8 +144,8 @@ def build_policy(spec: LatencyBenchSpec, configs_dir: str | None = None):
             backbone={"weights": "random", "dtype": "float32", "seed": spec.seed},
             vision={"model": dino, "weights": "random", "seed": spec.seed},
         )
-        sources = {"backbone": f"random weights, architecture of {model}",
-                   "vision": f"random weights, architecture of {dino}"}
+        sources = {"backbone": f"random weights, architecture of {recorded_name(model)}",
+                   "vision": f"random weights, architecture of {recorded_name(dino)}"}
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(spec.seed)
         policy = WorldActionPolicy(cfg)
@@ -338,7 +358,7 @@ def run_latency(spec: LatencyBenchSpec, configs_dir: str | None = None, progress
             })
     return {
         "bench": spec.model_dump(mode="json"),
-        "policy_config": cfg.model_dump(mode="json"),
+        "policy_config": _portable(cfg.model_dump(mode="json")),
         "sources": sources,
         "machine": machine_info(device),
         "versions": library_versions(),
