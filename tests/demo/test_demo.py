@@ -62,3 +62,16 @@ def test_dataset_is_a_lerobot_v3_dataset_of_successful_expert_episodes(demo):
     assert info["codebase_version"] == "v3.0" and info["fps"] == 20
     assert all(ep.get("success", True) for ep in ds.episodes)
     assert set(ds.camera_keys) == {"observation.images.image", "observation.images.wrist_image"}
+
+
+def test_the_report_points_to_a_readme_section_that_exists_and_claims_what_was_measured():
+    from pathlib import Path
+
+    from wamcore.demo.run import LEARN_SECTION, SIZES, expectations
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    headings = [ln[3:] for ln in readme.splitlines() if ln.startswith("## ")]
+    assert LEARN_SECTION in headings
+    assert not [h for h in headings if "works" in h.lower()]  # a title says what was measured, not a hope
+    text = expectations(SIZES["ci"], {"flow": 0.9}, {"successes": 0, "episodes": 4})
+    assert f'"{LEARN_SECTION}"' in text and "trained to succeed" not in text

@@ -79,6 +79,10 @@ def _eval_spec(size: DemoSize):
                     policy_image_size=size.image_size, hard_reset=False)
 
 
+#: the README section the report points to (tests/demo checks that it exists)
+LEARN_SECTION = "Train a policy on a CPU: what was measured"
+
+
 def expectations(size: DemoSize, stage2_final: dict, pooled: dict) -> str:
     """The report's first page: what this short run shows and what it cannot, with its own numbers."""
     flow = stage2_final.get("flow")
@@ -98,8 +102,9 @@ What it cannot show: a policy that works. {size.stage2_steps} stage-2 steps from
 flow loss far above where closed-loop success begins (in `wamcore learn`'s CPU recipe the first
 successes came with the loss near 0.2 after thousands of steps on 40 demonstrations), and the
 episode cap of {size.eval_max_steps} steps is shorter than many expert demonstrations (100 to 180 steps on
-libero_object task 0). Expect 0 successes here; a nonzero count is luck, not skill. For a policy
-trained to succeed, run `wamcore learn run` (README: "Train a policy that works on a CPU").
+libero_object task 0). Expect 0 successes here; a nonzero count is luck, not skill. `wamcore learn
+run` trains longer on more demonstrations; what it measured is in the README section
+"{LEARN_SECTION}".
 """
 
 
