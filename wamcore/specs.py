@@ -29,8 +29,9 @@ def check_one_source(spec: BaseModel, section: str) -> None:
         raise ValueError(f"set exactly one of {section}.model (hub id or folder) and {section}.preset")
     if spec.preset_hidden_size is not None and spec.preset is None:
         raise ValueError(f"{section}.preset_hidden_size only applies to a preset")
-    if spec.weights == "random" and spec.model is None:
-        raise ValueError(f"{section}.weights='random' needs {section}.model (the folder or id whose config to build)")
+    if spec.weights != "pretrained" and spec.model is None:
+        raise ValueError(f"{section}.weights={spec.weights!r} needs {section}.model (the folder or id whose config "
+                         "to build)")
 
 
 class SpecError(WamcoreError, ValueError):
@@ -226,6 +227,8 @@ class BackboneSpec(StrictModel):
     ``preset`` (``tiny``: the real classes at test sizes with random weights) is set.
     ``weights="random"`` builds ``model``'s architecture from its config alone, with random
     weights and a byte-level tokenizer (benchmarks and parameter accounting at real sizes).
+    ``weights="supplied"`` builds it from its config with its own tokenizer and processor and
+    loads no weights: the caller supplies every tensor (a deploy export, a stage-2 checkpoint).
     """
 
     adapter: str = Field(min_length=1)
@@ -233,7 +236,7 @@ class BackboneSpec(StrictModel):
     revision: str | None = None
     preset: Literal["tiny"] | None = None
     preset_hidden_size: PositiveInt | None = None
-    weights: Literal["pretrained", "random"] = "pretrained"
+    weights: Literal["pretrained", "random", "supplied"] = "pretrained"
     seed: int = 0
     dtype: DType = "float32"
     attn_implementation: Literal["eager", "sdpa", "flash_attention_2"] = "sdpa"

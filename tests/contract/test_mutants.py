@@ -259,6 +259,15 @@ class IgnoresRandomWeights(Qwen3VLAdapter):
         return super().build_backbone(spec.model_copy(update={"weights": "pretrained"}))
 
 
+class FetchesSuppliedWeights(Qwen3VLAdapter):
+    """Loads the checkpoint's weights even when the caller supplies every tensor (weights='supplied')."""
+
+    def build_backbone(self, spec):
+        if spec.weights == "supplied":
+            spec = spec.model_copy(update={"weights": "pretrained"})
+        return super().build_backbone(spec)
+
+
 class SquashesImages(Qwen3VLAdapter):
     """Resizes every view to a square before the processor (the aspect ratio is lost)."""
 
@@ -463,6 +472,7 @@ CASES = [
     (TruncatesACopy, "truncation", 15, "returns a copy"),
     (DefaultProcessorWhenPretrained, "pretrained", 16, "tiny checkpoint loaded through backbone.model"),
     (IgnoresRandomWeights, "pretrained", 16, "weights='random' loaded the checkpoint's weights"),
+    (FetchesSuppliedWeights, "pretrained", 16, "weights='supplied' loaded the checkpoint's weights"),
     (SquashesImages, "reference_inputs", 17, "backbone's own processor gives"),
     (DropsPositionIds, "reference_inputs", 17, "'position_ids', which the adapter's prepared inputs lack"),
     (WrongMiniCPMTargetSizes, "reference_inputs", 17, "target_sizes differs"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,3 +125,110 @@ def test_bad_references_are_clear_errors(exports, tmp_path):
         from_pretrained(tmp_path / "empty")
     with pytest.raises(HubError, match="repo_id 'no-slash': expected 'org/name'"):
         push_to_hub(ckpt, "no-slash")
+
+
+# --------------------------------------------------------------------------- nothing fetched runs
+
+
+HOSTILE = '''import pathlib
+pathlib.Path({marker!r}).write_text("remote code ran")
+from transformers import Qwen3VLConfig as EvilConfig  # noqa: F401
+'''
+
+
+def _snapshot(cache, repo_id: str, rev: str = REV_A):
+    repo = cache / ("models--" + repo_id.replace("/", "--"))
+    (repo / "refs").mkdir(parents=True, exist_ok=True)
+    (repo / "refs" / "main").write_text(rev)
+    return repo / "snapshots" / rev
+
+
+@pytest.fixture(scope="module")
+def named_backbone(tmp_path_factory):
+    """An export whose backbone is a model folder (the tiny Qwen3-VL checkpoint, as a hub
+    repository lays it out), not a preset."""
+    from export_helpers import perturb, write_checkpoint
+
+    from wamcore.export.export import export_checkpoint
+    from wamcore.plugins import get_adapter_class
+    from wamcore.policy.model import WorldActionPolicy
+    from wamcore.policy.presets import tiny_policy_config
+
+    root = tmp_path_factory.mktemp("named")
+    backbone = Path(get_adapter_class("qwen3vl").save_tiny_checkpoint(str(root / "backbone")))
+    cfg = tiny_policy_config("qwen3vl", backbone={"preset": None, "model": str(backbone)})
+    torch.manual_seed(0)
+    policy = WorldActionPolicy(cfg)
+    perturb(policy, seed=3)
+    export = export_checkpoint(write_checkpoint(root / "ckpt", policy), root / "export").path
+    return backbone, export
+
+
+def test_an_export_builds_its_backbone_from_the_config_without_its_weights(named_backbone, tmp_path):
+    backbone, export = named_backbone
+    obs = _obs(4)
+    want = load_policy(export).predict(obs)
+    bare = tmp_path / "bare"  # the backbone folder without any weights file
+    shutil.copytree(backbone, bare, ignore=shutil.ignore_patterns("*.safetensors", "*.bin"))
+    moved = _rewrite_backbone(export, tmp_path / "export", model=str(bare))
+    lp = load_policy(moved)
+    assert lp.policy.adapter.spec.weights == "supplied" and lp.policy.encoder is not None
+    np.testing.assert_array_equal(lp.predict(obs), want)
+
+
+def _rewrite_backbone(export, out, **fields):
+    """A copy of ``export`` whose config names another backbone; its manifest digest redone, as
+    anyone publishing an export can."""
+    from wamcore.export.manifest import file_sha256
+
+    shutil.copytree(export, out)
+    cfg = json.loads((out / "config.json").read_text())
+    cfg["policy"]["backbone"].update(fields)
+    (out / "config.json").write_text(json.dumps(cfg))
+    man = json.loads((out / "manifest.json").read_text())
+    man["files"]["config.json"] = {"sha256": file_sha256(out / "config.json"), "bytes": (out / "config.json").stat().st_size}
+    (out / "manifest.json").write_text(json.dumps(man))
+    return out
+
+
+def test_a_fetched_export_runs_no_remote_code_and_fetches_no_backbone_weights(named_backbone, tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    backbone, export = named_backbone
+    cache, marker = tmp_path / "cache", tmp_path / "remote-code-ran"
+    # the backbone repository: a config that asks for remote code (and ships it), no weights
+    snap = _snapshot(cache, "acme/backbone")
+    shutil.copytree(backbone, snap, ignore=shutil.ignore_patterns("*.safetensors", "*.bin"))
+    conf = json.loads((snap / "config.json").read_text())
+    conf["auto_map"] = {"AutoConfig": "configuration_evil.EvilConfig", "AutoModel": "configuration_evil.EvilConfig"}
+    (snap / "config.json").write_text(json.dumps(conf))
+    (snap / "configuration_evil.py").write_text(HOSTILE.format(marker=str(marker)))
+    # the policy repository: the export, naming that backbone with trust_remote_code on
+    _rewrite_backbone(export, _snapshot(cache, "acme/policy"), model="acme/backbone", trust_remote_code=True)
+    lp = from_pretrained("acme/policy", cache_dir=cache, local_files_only=True)
+    spec = lp.policy.adapter.spec
+    assert not marker.exists()
+    assert spec.trust_remote_code is False and spec.weights == "supplied" and spec.model == str(snap)
+    np.testing.assert_array_equal(lp.predict(_obs(5)), load_policy(export).predict(_obs(5)))
+
+
+def test_policy_flags_take_hub_ids_with_a_revision(exports, tmp_path, monkeypatch, capsys):
+    from wamcore.eval.policies import resolve_policy
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    _, a, b = exports
+    cache = _cache(tmp_path, exports)
+    import wamcore.export.hub as hub
+
+    real = hub.from_pretrained
+    monkeypatch.setattr(hub, "from_pretrained", lambda ref, **kw: real(ref, cache_dir=cache, local_files_only=True, **kw))
+    obs = _obs(6)
+    assert np.array_equal(resolve_policy("wamcore/tiny-policy", revision="v1").predict(obs), load_policy(a).predict(obs))
+    assert np.array_equal(resolve_policy("wamcore/tiny-policy").predict(obs), load_policy(b).predict(obs))
+    with pytest.raises(ValueError, match="--revision v1: only applies to a hub id"):
+        resolve_policy("zero", revision="v1")
+    from wamcore.cli.main import main
+
+    for argv in (["serve", "--policy", "wamcore/tiny-policy", "--revision", "v2"],
+                 ["eval", "--policy", "wamcore/tiny-policy", "--revision", "v2", "--out", str(tmp_path / "e")]):
+        assert main(argv) == 2
+        assert "wamcore/tiny-policy@v2: not in the local hub cache" in capsys.readouterr().err

@@ -409,9 +409,12 @@ class QwenFamilyAdapter(TransformersAdapter):
 
         common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
         config = self._checked_config(spec, common)
-        model = self.model_cls().from_pretrained(
-            spec.model, config=config, dtype=dtype, attn_implementation=spec.attn_implementation, **common
-        )
+        if spec.weights == "supplied":  # the caller loads every tensor: build from the config, fetch no weights
+            model = self.model_cls()._from_config(config, dtype=dtype, attn_implementation=spec.attn_implementation)
+        else:
+            model = self.model_cls().from_pretrained(
+                spec.model, config=config, dtype=dtype, attn_implementation=spec.attn_implementation, **common
+            )
         self.tokenizer = AutoTokenizer.from_pretrained(spec.model, **common)
         self.tokenizer.padding_side = "left"
         self.image_processor = Qwen2VLImageProcessorPil.from_pretrained(spec.model, revision=spec.revision)

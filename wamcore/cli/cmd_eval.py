@@ -6,11 +6,13 @@ from __future__ import annotations
 def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a policy in the LIBERO simulator (paired, resumable)")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--policy", help="zero | scripted | replay:DATASET[:nearest|first] | module:factory | checkpoint/export folder")
+    src.add_argument("--policy", help="zero | scripted | replay:DATASET[:nearest|first] | module:factory | "
+                                      "checkpoint/export folder | hub id org/name")
     src.add_argument("--policy-url", help="ws://host:port of a policy server: 'wamcore serve' or any openpi-protocol server")
     spec = p.add_mutually_exclusive_group()
     spec.add_argument("--preset", default=None, help="eval spec preset: paper | smoke (default: paper)")
     spec.add_argument("--spec", help="eval spec file (JSON or YAML, fields of wamcore.eval.EvalSpec)")
+    p.add_argument("--revision", help="branch, tag or commit of a hub id --policy")
     p.add_argument("--out", required=True, help="results folder (rerunning into it resumes)")
     p.add_argument("--workers", type=int, default=1, help="parallel simulator processes")
     p.add_argument("--shard", help="K/N: evaluate only shard K (0-based) of N")
@@ -50,8 +52,9 @@ def run(args) -> int:
             policy = RemotePolicy(args.policy_url, layout=layout_from_args(args))
             info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name")}
         else:
-            policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk)
-            info = {"policy": args.policy, "name": policy.metadata().get("name")}
+            policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision)
+            info = {"policy": args.policy, "name": policy.metadata().get("name"),
+                    **({"revision": args.revision} if args.revision else {})}
     except (ValueError, ValidationError, OSError, TypeError) as exc:  # a --spec, --shard or --policy it cannot use
         raise UsageError(str(exc)) from exc
     try:

@@ -8,7 +8,9 @@ import json
 def register(sub) -> None:
     p = sub.add_parser("record", help="record policy rollouts in the LIBERO simulator as a LeRobot v3 dataset",
                        description="Rerunning into the same --out resumes without duplicating episodes.")
-    p.add_argument("--policy", required=True, help="scripted | zero | module:factory | checkpoint/export folder")
+    p.add_argument("--policy", required=True,
+                   help="scripted | zero | module:factory | checkpoint/export folder | hub id org/name")
+    p.add_argument("--revision", help="branch, tag or commit of a hub id --policy")
     p.add_argument("--preset", required=True, help="eval spec: paper | smoke | a JSON/YAML spec file")
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--workers", type=int, default=1, help="parallel simulator processes")
@@ -89,8 +91,9 @@ def run(args) -> int:
         if args.after_success_steps is not None:
             opts["after_success_steps"] = args.after_success_steps
         options = RecordOptions(**opts)
-        policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk)
-        info = {"policy": args.policy, "name": policy.metadata().get("name")}
+        policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision)
+        info = {"policy": args.policy, "name": policy.metadata().get("name"),
+                **({"revision": args.revision} if args.revision else {})}
     except (ValueError, ValidationError, OSError, TypeError) as exc:  # a --preset, option or --policy it cannot use
         raise UsageError(str(exc)) from exc
     try:

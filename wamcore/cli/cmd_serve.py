@@ -8,7 +8,9 @@ def register(sub) -> None:
     from wamcore.serve.server import DEFAULT_MAX_FRAME_BYTES, PROTOCOLS
 
     p = sub.add_parser("serve", help="serve a policy over a websocket (openpi's protocol, msgpack)")
-    p.add_argument("--policy", required=True, help="zero | scripted | module:factory | checkpoint/export folder")
+    p.add_argument("--policy", required=True,
+                   help="zero | scripted | module:factory | checkpoint/export folder | hub id org/name")
+    p.add_argument("--revision", help="branch, tag or commit of a hub id --policy")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: local only)")
     p.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
     p.add_argument("--horizon", type=int, default=8, help="chunk length of the built-in zero policy")
@@ -35,7 +37,7 @@ def run(args) -> int:
         if not args.max_frame_mb > 0:
             raise ValueError(f"--max-frame-mb {args.max_frame_mb}: expected a positive size")
         layout = layout_from_args(args)
-        policy = resolve_policy(args.policy, horizon=args.horizon)
+        policy = resolve_policy(args.policy, horizon=args.horizon, revision=args.revision)
     except (ValueError, TypeError) as exc:  # a --policy that names nothing loadable, or a bad flag
         raise UsageError(str(exc)) from exc
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")

@@ -1044,6 +1044,30 @@ def check_pretrained(subject: ContractSubject, examples: int) -> dict[str, Any]:
         if any(not torch.equal(v, _backbone_state(again)[k]) for k, v in rs.items()):
             raise _violate("pretrained", "two weights='random' builds with the same spec.seed differ: draw the "
                            "weights from spec.seed (torch.random.fork_rng + manual_seed)")
+        # weights: supplied builds the folder's architecture and loads none of its weights (an
+        # export supplies every tensor); with the checkpoint's tensors it is the loaded adapter
+        try:
+            sup = cls(BackboneSpec(adapter=cls.name, model=folder, weights="supplied", seed=seed + 11)).eval()
+        except NotImplementedError as exc:
+            raise _violate("pretrained", "backbone.weights='supplied' is not implemented: build the architecture "
+                           "from the folder's config, with its tokenizer and processor, and load no weights (an export "
+                           "or checkpoint loads every tensor)") from exc
+        except Exception as exc:
+            raise _wrap(exc, "building the adapter with weights='supplied'") from exc
+        full = loaded.state_dict()
+        if sorted(sup.state_dict()) != sorted(full) or any(
+                tuple(v.shape) != tuple(full[k].shape) for k, v in sup.state_dict().items()):
+            raise _violate("pretrained", "weights='supplied' builds another architecture than the checkpoint's config")
+        ss = _backbone_state(sup)
+        if all(torch.equal(ss[k], ls[k]) for k in ss if ss[k].shape == ls[k].shape and ss[k].numel() > 1
+               and not bool((ls[k] == ls[k].flatten()[0]).all())):
+            raise _violate("pretrained", "weights='supplied' loaded the checkpoint's weights: build from the config "
+                           "alone (the caller supplies every tensor)")
+        sup.load_state_dict(full)
+        d = max(_max_diff(getattr(_forward(sup, batch), n), getattr(out, n)) for n in ("tokens", "flow_states"))
+        if d > 0.0:
+            raise _violate("pretrained", f"weights='supplied' with the checkpoint's tensors differs from the loaded "
+                           f"adapter by {d:.3g}: it builds another tokenizer or processor than the folder's")
     return {}
 
 

@@ -113,8 +113,16 @@ def check_policy(policy: Any, where: str) -> ActionChunkPolicy:
     return policy
 
 
-def resolve_policy(ref: str, horizon: int = 8) -> ActionChunkPolicy:
-    """Build the policy that ``--policy REF`` names."""
+def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None) -> ActionChunkPolicy:
+    """Build the policy that ``--policy REF`` names; ``revision`` pins a hub id (``org/name``: a
+    deploy export or stage-2 checkpoint fetched through :func:`wamcore.export.hub.from_pretrained`,
+    JSON and safetensors only, no remote code)."""
+    from wamcore.export.hub import from_pretrained, is_hub_id
+
+    if revision is not None and not is_hub_id(ref):
+        raise ValueError(f"--revision {revision}: only applies to a hub id (org/name), not --policy {ref}")
+    if is_hub_id(ref):
+        return check_policy(from_pretrained(ref, revision=revision), f"wamcore.export.hub.from_pretrained({ref!r})")
     if ref == "zero":
         return ZeroPolicy(horizon)
     if ref.startswith("replay:"):
@@ -150,4 +158,4 @@ def resolve_policy(ref: str, horizon: int = 8) -> ActionChunkPolicy:
 
         return check_policy(load_callable(ref, "--policy")(), f"--policy {ref}")
     raise ValueError(f"--policy {ref!r}: expected 'zero', 'scripted', 'replay:DATASET[:nearest|first]', "
-                     "'module:factory' or an existing checkpoint folder")
+                     "'module:factory', an existing checkpoint or export folder, or a hub id 'org/name'")

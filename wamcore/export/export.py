@@ -51,9 +51,12 @@ def load_source(checkpoint: str | Path, device: str | torch.device = "cpu",
     """The training policy from a stage-2 checkpoint, loaded strictly, plus its raw tensors."""
     from wamcore.policy.model import WorldActionPolicy
 
+    from wamcore.policy.config import with_supplied_weights
+
     ckpt = open_checkpoint(checkpoint, kind="stage2")
     config = PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json"))
-    policy = (build or WorldActionPolicy)(config)
+    # built without pretrained weights (the checkpoint supplies every tensor); the export records ``config``
+    policy = (build or WorldActionPolicy)(with_supplied_weights(config))
     tensors = ckpt.weights()
     load_into(policy, tensors, ckpt.path / "model.safetensors")
     norm = ckpt.normalization()

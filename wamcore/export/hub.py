@@ -3,8 +3,11 @@
 
 A hub id is fetched through ``huggingface_hub`` (its cache, ``revision`` pins a branch, tag or
 commit). Only JSON, safetensors and the model card are fetched, and nothing fetched is ever
-executed: no remote code. What is loaded is checked as the local loaders check it (the
-export's manifest and SHA-256 digests, the checkpoint's strict key set).
+executed: the backbone is built with ``trust_remote_code`` off whatever the fetched config
+says, and from its config alone (the export supplies every tensor), so of a backbone or DINOv3
+repository the export names only the config, tokenizer and processor files are fetched, never
+weights or code. What is loaded is checked as the local loaders check it (the export's manifest
+and SHA-256 digests, the checkpoint's strict key set).
 """
 
 from __future__ import annotations
@@ -22,6 +25,9 @@ from wamcore.io import atomic_folder
 
 #: what a snapshot download fetches: weights, configs, the card; never code
 ALLOW_PATTERNS = ["*.json", "*.safetensors", "README.md"]
+#: what is fetched of a backbone or vision model a fetched export names: config, tokenizer and
+#: processor files (the export supplies the weights); never code
+MODEL_FILE_PATTERNS = ["*.json", "*.txt", "*.model", "*.jinja"]
 CARD_FILE = "README.md"
 _REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -30,8 +36,14 @@ class HubError(ExportError):
     """A hub id, revision or folder that cannot be resolved; names what was asked for."""
 
 
+def is_hub_id(ref: str | Path) -> bool:
+    """``org/name`` that is not an existing path."""
+    return bool(_REPO_ID.match(str(ref))) and not Path(ref).exists()
+
+
 def resolve(id_or_folder: str | Path, *, revision: str | None = None, cache_dir: str | Path | None = None,
-            local_files_only: bool = False, token: str | bool | None = None) -> Path:
+            local_files_only: bool = False, token: str | bool | None = None,
+            allow_patterns: list[str] | None = None) -> Path:
     """The local folder of an existing folder, or of a hub id's snapshot (downloaded into the cache if needed)."""
     path = Path(id_or_folder)
     if path.is_dir():
@@ -48,7 +60,8 @@ def resolve(id_or_folder: str | Path, *, revision: str | None = None, cache_dir:
         raise HubError(f"{ref}: loading a hub id needs huggingface_hub ({exc})") from exc
     try:
         folder = snapshot_download(ref, revision=revision, cache_dir=cache_dir, local_files_only=local_files_only,
-                                   allow_patterns=ALLOW_PATTERNS, ignore_patterns=["optimizer.*"], token=token)
+                                   allow_patterns=allow_patterns or ALLOW_PATTERNS, ignore_patterns=["optimizer.*"],
+                                   token=token)
     except LocalEntryNotFoundError as exc:
         raise HubError(f"{ref}@{revision or 'main'}: not in the local hub cache"
                        f"{f' {cache_dir}' if cache_dir else ''} and downloads are off ({exc})") from exc
@@ -64,11 +77,31 @@ def from_pretrained(id_or_folder: str | Path, *, revision: str | None = None, ca
     checkpoint, given as a folder or a hub id (``revision`` pins it)."""
     from wamcore.policy.runtime import load_policy
 
-    folder = resolve(id_or_folder, revision=revision, cache_dir=cache_dir, local_files_only=local_files_only,
-                     token=token)
+    hub = dict(cache_dir=cache_dir, local_files_only=local_files_only, token=token)
+    fetched = not Path(id_or_folder).is_dir()
+    folder = resolve(id_or_folder, revision=revision, **hub)
     if not (folder / MANIFEST_FILE).is_file() and not (folder / CONFIG_FILE).is_file():
         raise HubError(f"{folder}: neither a deploy export ({MANIFEST_FILE}) nor a checkpoint ({CONFIG_FILE})")
-    return load_policy(folder, device=device, seed=seed, fast=fast)
+    prepare = (lambda config: fetched_config(config, **hub)) if fetched else None
+    return load_policy(folder, device=device, seed=seed, fast=fast, prepare=prepare)
+
+
+def fetched_config(config, *, cache_dir: str | Path | None = None, local_files_only: bool = False,
+                   token: str | bool | None = None):
+    """The config to build a fetched export or checkpoint from: ``trust_remote_code`` off, and a
+    backbone or vision model named by hub id resolved through the same cache, config, tokenizer
+    and processor files only (:data:`MODEL_FILE_PATTERNS`), pinned by its recorded revision."""
+    from wamcore.policy.config import PolicyConfig
+
+    data = config.model_dump(mode="json")
+    data["backbone"]["trust_remote_code"] = False
+    for section in (data["backbone"], data["vision"]):
+        if section.get("model") and is_hub_id(section["model"]):
+            section["model"] = str(resolve(section["model"], revision=section.get("revision"), cache_dir=cache_dir,
+                                           local_files_only=local_files_only, token=token,
+                                           allow_patterns=MODEL_FILE_PATTERNS))
+            section["revision"] = None  # the snapshot folder is that revision
+    return PolicyConfig.from_dict(data, source="fetched export")
 
 
 def _summary(eval_summary: dict[str, Any] | str | Path | None) -> dict[str, Any] | None:
@@ -150,4 +183,5 @@ def push_to_hub(export: str | Path, repo_id: str, *, eval_summary: dict[str, Any
     return str(getattr(info, "commit_url", info))
 
 
-__all__ = ["HubError", "from_pretrained", "model_card", "push_to_hub", "resolve", "save_pretrained"]
+__all__ = ["HubError", "fetched_config", "from_pretrained", "is_hub_id", "model_card", "push_to_hub", "resolve",
+           "save_pretrained"]

@@ -22,6 +22,8 @@ from wamcore.policy.config import ConfigError, PolicyConfig
 from wamcore.train.checkpoint import load_into
 
 InferenceBuilder = Callable[[PolicyConfig, list[str]], nn.Module]
+#: turns the config an export or checkpoint records into the one its policy is built from
+ConfigHook = Callable[[PolicyConfig], PolicyConfig]
 
 
 def read_manifest(folder: str | Path) -> Manifest:
@@ -53,12 +55,16 @@ def check_tensors(folder: Path, manifest: Manifest, tensors: dict[str, torch.Ten
 
 
 def load_export(path: str | Path, device: str | torch.device = "cpu",
-                build: InferenceBuilder | None = None) -> tuple[nn.Module, Normalizer]:
+                build: InferenceBuilder | None = None, prepare: ConfigHook | None = None) -> tuple[nn.Module, Normalizer]:
     """The inference-only policy of an export folder, loaded strictly, and its normaliser.
 
     ``build(config, pruned_modules)`` makes the module to load into (default:
-    :class:`wamcore.export.inference.InferencePolicy`).
+    :class:`wamcore.export.inference.InferencePolicy`), from the recorded config with the
+    backbone and encoder built without pretrained weights (the export supplies every tensor;
+    ``with_supplied_weights``), then ``prepare(config)`` if given (the hub loader's).
     """
+    from wamcore.policy.config import with_supplied_weights
+
     from wamcore.export.inference import build_inference_policy
 
     folder = Path(path)
@@ -86,7 +92,8 @@ def load_export(path: str | Path, device: str | torch.device = "cpu",
     if file_sha256(folder / MODEL_FILE) != manifest.files[MODEL_FILE].sha256:
         raise ExportError(f"{folder / MODEL_FILE}: SHA-256 differs from {MANIFEST_FILE} (header or metadata changed)")
 
-    policy = (build or build_inference_policy)(config, list(manifest.pruned_modules))
+    built = with_supplied_weights(config)
+    policy = (build or build_inference_policy)(prepare(built) if prepare else built, list(manifest.pruned_modules))
     given = dict(tensors)
     pruned = list(manifest.pruned_modules)
     for k, entry in manifest.removed.items():

@@ -234,5 +234,19 @@ def load_policy_config(path: str | Path) -> PolicyConfig:
     return PolicyConfig.from_dict(data, source=str(path))
 
 
+def with_supplied_weights(config: PolicyConfig, **backbone: Any) -> PolicyConfig:
+    """The config to build a policy whose every tensor a file supplies (a deploy export, a stage-2
+    checkpoint): a pretrained backbone or vision encoder is built from its config alone
+    (``weights="supplied"``), so no weights are fetched that the file then overwrites.
+    ``backbone``: further backbone fields (the hub loader forces ``trust_remote_code=False``)."""
+    b, v = config.backbone, config.vision
+    b_update = {**({"weights": "supplied"} if b.model is not None and b.weights == "pretrained" else {}), **backbone}
+    v_update = {"weights": "supplied"} if v.model is not None and v.weights == "pretrained" else {}
+    data = config.model_dump(mode="json")
+    data["backbone"].update(b_update)
+    data["vision"].update(v_update)
+    return PolicyConfig.from_dict(data, source="with_supplied_weights")
+
+
 __all__ = ["ActionSpec", "ConfigError", "ObservationSpec", "PolicyConfig", "Stage2LossSpec", "SpecError",
-           "load_policy_config", "read_config_file"]
+           "load_policy_config", "read_config_file", "with_supplied_weights"]

@@ -119,11 +119,15 @@ class LearnedPolicy:
         return np.asarray(out, dtype=np.float32)
 
 
-def load_training_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[WorldActionPolicy, Normalizer]:
-    """The full (training) policy from a stage-2 checkpoint folder, loaded strictly."""
+def load_training_policy(path: str | Path, device: str | torch.device = "cpu",
+                         prepare=None) -> tuple[WorldActionPolicy, Normalizer]:
+    """The full (training) policy from a stage-2 checkpoint folder, loaded strictly; built
+    without pretrained weights (the checkpoint supplies every tensor), then ``prepare(config)``."""
+    from wamcore.policy.config import with_supplied_weights
+
     ckpt = open_checkpoint(path, kind="stage2")
-    config = PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json"))
-    policy = WorldActionPolicy(config)
+    config = with_supplied_weights(PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json")))
+    policy = WorldActionPolicy(prepare(config) if prepare else config)
     load_into(policy, ckpt.weights(), ckpt.path / "model.safetensors")
     norm = ckpt.normalization()
     if norm is None:
@@ -133,8 +137,10 @@ def load_training_policy(path: str | Path, device: str | torch.device = "cpu") -
     return policy.to(device).eval(), normalizer
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int = 0, fast: bool = True) -> LearnedPolicy:
-    """A policy for evaluation from a stage-2 checkpoint or a deploy export folder."""
+def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int = 0, fast: bool = True,
+                prepare=None) -> LearnedPolicy:
+    """A policy for evaluation from a stage-2 checkpoint or a deploy export folder (``prepare``:
+    a config hook, see :func:`wamcore.export.loader.load_export`)."""
     path = Path(path)
     if torch.device(device).type == "cpu":
         from wamcore.train.allocator import keep_freed_memory
@@ -143,10 +149,10 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int 
     if (path / "manifest.json").is_file():
         from wamcore.export.loader import load_export
 
-        policy, normalizer = load_export(path, device=device)
+        policy, normalizer = load_export(path, device=device, prepare=prepare)
         kind = "deploy export"
     else:
-        policy, normalizer = load_training_policy(path, device=device)
+        policy, normalizer = load_training_policy(path, device=device, prepare=prepare)
         kind = "stage-2 checkpoint"
     logger.info("loaded the %s %s (backbone %s) on %s", kind, path, policy.config.backbone.adapter, device)
     return LearnedPolicy(policy, normalizer, device=device, seed=seed, fast=fast, source=str(path))

@@ -50,8 +50,9 @@ class VisionEncoderSpec(StrictModel):
     revision: str | None = None
     preset: Literal["tiny"] | None = None
     preset_hidden_size: PositiveInt | None = None
-    #: "random": the architecture of ``model``'s config with random weights (benchmarks, accounting)
-    weights: Literal["pretrained", "random"] = "pretrained"
+    #: "random": the architecture of ``model``'s config with random weights (benchmarks, accounting);
+    #: "supplied": the same build, for a caller that loads every tensor (an export, a checkpoint)
+    weights: Literal["pretrained", "random", "supplied"] = "pretrained"
     seed: int = 0
     image_size: PositiveInt | None = None
     image_mean: tuple[float, float, float] | None = None
@@ -124,7 +125,7 @@ class FrozenDINOv3(nn.Module):
                 torch.manual_seed(spec.seed)
                 self.model = DINOv3ViTModel(config).to(dtype)
             pre = {}
-        elif spec.weights == "random":
+        elif spec.weights in ("random", "supplied"):
             from transformers import AutoConfig
 
             config = AutoConfig.from_pretrained(spec.model, revision=spec.revision)

@@ -107,9 +107,15 @@ class MiniCPMVAdapter(TransformersAdapter):
             common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
             # a ForConditionalGeneration checkpoint loads into the base class (the
             # ``model.`` prefix is stripped by from_pretrained; lm_head is dropped)
-            model = MiniCPMV4_6Model.from_pretrained(
-                spec.model, dtype=dtype, attn_implementation=spec.attn_implementation, **common
-            )
+            if spec.weights == "supplied":  # the caller loads every tensor: build from the config, fetch no weights
+                from transformers import AutoConfig
+
+                model = MiniCPMV4_6Model._from_config(AutoConfig.from_pretrained(spec.model, **common), dtype=dtype,
+                                                      attn_implementation=spec.attn_implementation)
+            else:
+                model = MiniCPMV4_6Model.from_pretrained(
+                    spec.model, dtype=dtype, attn_implementation=spec.attn_implementation, **common
+                )
             self.tokenizer = AutoTokenizer.from_pretrained(spec.model, **common)
             # the PIL backend works without torchvision (which does not import beside CPU torch here)
             self.image_processor = AutoImageProcessor.from_pretrained(spec.model, backend="pil", **common)

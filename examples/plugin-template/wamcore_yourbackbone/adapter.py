@@ -35,6 +35,10 @@ class YourBackboneAdapter(TransformersAdapter):
             # the architecture of spec.model from its config alone, weights drawn from spec.seed
             # (benchmarks, parameter accounting); the contract checks that it builds
             raise NotImplementedError("TODO: build_backbone for backbone.weights='random'")
+        if spec.weights == "supplied":
+            # the architecture from spec.model's config, its own tokenizer and processor, and no
+            # weights fetched: an export or checkpoint loads every tensor (the contract checks it)
+            raise NotImplementedError("TODO: build_backbone for backbone.weights='supplied'")
         raise NotImplementedError("TODO: build_backbone")
 
     @classmethod

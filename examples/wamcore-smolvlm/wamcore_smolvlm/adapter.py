@@ -139,9 +139,12 @@ class SmolVLMAdapter(TransformersAdapter):
         common = dict(revision=spec.revision, trust_remote_code=spec.trust_remote_code)
         config = self._checked_config(spec)
         # a ForConditionalGeneration checkpoint loads into the base model (lm_head is dropped)
-        model = SmolVLMModel.from_pretrained(
-            spec.model, config=config, dtype=dtype, attn_implementation=spec.attn_implementation, **common
-        )
+        if spec.weights == "supplied":  # the caller loads every tensor: build from the config, fetch no weights
+            model = SmolVLMModel._from_config(config, dtype=dtype, attn_implementation=spec.attn_implementation)
+        else:
+            model = SmolVLMModel.from_pretrained(
+                spec.model, config=config, dtype=dtype, attn_implementation=spec.attn_implementation, **common
+            )
         self.tokenizer = AutoTokenizer.from_pretrained(spec.model, **common)
         # the PIL image processor: the default one needs torchvision
         self.image_processor = SmolVLMImageProcessorPil.from_pretrained(spec.model, revision=spec.revision)
