@@ -163,6 +163,14 @@ class IgnoresInstructionLimit(Qwen3VLAdapter):
         return list(self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"])
 
 
+class IgnoresOverflowConfig(Qwen3VLAdapter):
+    """Truncates on its own, silently, even where the config says instruction_overflow: error."""
+
+    def _instruction_ids(self, text):
+        ids = self.tokenizer(text, add_special_tokens=False, split_special_tokens=True)["input_ids"]
+        return list(ids)[: self.spec.max_instruction_tokens]
+
+
 class ControlTokensAsMarkup(Qwen3VLAdapter):
     """Tokenizes user text with special tokens recognised: a typed "<|image_pad|>" becomes an image slot."""
 
@@ -249,6 +257,15 @@ class IgnoresRandomWeights(Qwen3VLAdapter):
 
     def build_backbone(self, spec):
         return super().build_backbone(spec.model_copy(update={"weights": "pretrained"}))
+
+
+class FetchesSuppliedWeights(Qwen3VLAdapter):
+    """Loads the checkpoint's weights even when the caller supplies every tensor (weights='supplied')."""
+
+    def build_backbone(self, spec):
+        if spec.weights == "supplied":
+            spec = spec.model_copy(update={"weights": "pretrained"})
+        return super().build_backbone(spec)
 
 
 class SquashesImages(Qwen3VLAdapter):
@@ -445,6 +462,7 @@ CASES = [
     (TruncatesInstructionsEarly, "instruction", 11, "differ only in the last word"),
     (IgnoresInstructionLimit, "instruction", 11, "does not apply spec.max_instruction_tokens"),
     (ControlTokensAsMarkup, "instruction", 11, "split_special_tokens"),
+    (IgnoresOverflowConfig, "instruction", 11, "instruction_overflow='error' but an instruction longer"),
     (SwapsChannelsInPlace, "caller_batch", 12, "batch.images['main'] changed in place"),
     (PunctuatesInPlace, "caller_batch", 12, "batch.instructions changed"),
     (SharesQueryParameter, "query_parameters", 13, "'flow_queries' is not in named_parameters()"),
@@ -454,6 +472,7 @@ CASES = [
     (TruncatesACopy, "truncation", 15, "returns a copy"),
     (DefaultProcessorWhenPretrained, "pretrained", 16, "tiny checkpoint loaded through backbone.model"),
     (IgnoresRandomWeights, "pretrained", 16, "weights='random' loaded the checkpoint's weights"),
+    (FetchesSuppliedWeights, "pretrained", 16, "weights='supplied' loaded the checkpoint's weights"),
     (SquashesImages, "reference_inputs", 17, "backbone's own processor gives"),
     (DropsPositionIds, "reference_inputs", 17, "'position_ids', which the adapter's prepared inputs lack"),
     (WrongMiniCPMTargetSizes, "reference_inputs", 17, "target_sizes differs"),

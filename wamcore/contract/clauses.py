@@ -804,6 +804,20 @@ def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]
                                f"where a plain instruction gives {ref_counts[i]}: user text is tokenized with special "
                                "tokens recognised (tokenize it with split_special_tokens=True, or escape it)")
         _forward(adapter, batch)
+    # where the config says backbone.instruction_overflow: error, an over-limit instruction is refused
+    strict = _call("building the adapter", subject.build, max_instruction_tokens=small, instruction_overflow="error")
+    try:
+        _forward_raw(strict, BatchRecipe((texts[0],), views, 32, 40, 5, None).build())
+    except BatchError as exc:
+        if "max_instruction_tokens" not in str(exc):
+            raise _violate("instruction", f"an over-limit instruction raised {exc!r}, which does not name "
+                           "max_instruction_tokens") from exc
+    except Exception as exc:
+        raise _wrap(exc, "an over-limit instruction (backbone.instruction_overflow='error')") from exc
+    else:
+        raise _violate("instruction", f"backbone.instruction_overflow='error' but an instruction longer than "
+                       f"max_instruction_tokens={small} was accepted (limit instructions with "
+                       "BackboneAdapter.limit_instruction)")
     return {"control_strings": len(strings), "overflow": mode}
 
 
@@ -1030,6 +1044,30 @@ def check_pretrained(subject: ContractSubject, examples: int) -> dict[str, Any]:
         if any(not torch.equal(v, _backbone_state(again)[k]) for k, v in rs.items()):
             raise _violate("pretrained", "two weights='random' builds with the same spec.seed differ: draw the "
                            "weights from spec.seed (torch.random.fork_rng + manual_seed)")
+        # weights: supplied builds the folder's architecture and loads none of its weights (an
+        # export supplies every tensor); with the checkpoint's tensors it is the loaded adapter
+        try:
+            sup = cls(BackboneSpec(adapter=cls.name, model=folder, weights="supplied", seed=seed + 11)).eval()
+        except NotImplementedError as exc:
+            raise _violate("pretrained", "backbone.weights='supplied' is not implemented: build the architecture "
+                           "from the folder's config, with its tokenizer and processor, and load no weights (an export "
+                           "or checkpoint loads every tensor)") from exc
+        except Exception as exc:
+            raise _wrap(exc, "building the adapter with weights='supplied'") from exc
+        full = loaded.state_dict()
+        if sorted(sup.state_dict()) != sorted(full) or any(
+                tuple(v.shape) != tuple(full[k].shape) for k, v in sup.state_dict().items()):
+            raise _violate("pretrained", "weights='supplied' builds another architecture than the checkpoint's config")
+        ss = _backbone_state(sup)
+        if all(torch.equal(ss[k], ls[k]) for k in ss if ss[k].shape == ls[k].shape and ss[k].numel() > 1
+               and not bool((ls[k] == ls[k].flatten()[0]).all())):
+            raise _violate("pretrained", "weights='supplied' loaded the checkpoint's weights: build from the config "
+                           "alone (the caller supplies every tensor)")
+        sup.load_state_dict(full)
+        d = max(_max_diff(getattr(_forward(sup, batch), n), getattr(out, n)) for n in ("tokens", "flow_states"))
+        if d > 0.0:
+            raise _violate("pretrained", f"weights='supplied' with the checkpoint's tensors differs from the loaded "
+                           f"adapter by {d:.3g}: it builds another tokenizer or processor than the folder's")
     return {}
 
 
