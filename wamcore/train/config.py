@@ -44,6 +44,23 @@ class OptimSpec(StrictModel):
     schedule: Literal["constant", "cosine"] = "constant"
 
 
+#: where training metrics go; JSONL (metrics.jsonl) is always written and stays the source of truth
+LOG_TARGETS = ("jsonl", "tensorboard", "wandb")
+
+
+class TrackerSpec(StrictModel):
+    """The experiment tracker's run (TensorBoard and W&B; see wamcore.train.tracking)."""
+
+    project: str = Field(default="wamcore", min_length=1)
+    #: default: the stage and the run folder's name
+    run_name: str | None = None
+    tags: tuple[str, ...] = ()
+    #: W&B's mode: offline writes the run under the run folder for a later ``wandb sync``
+    mode: Literal["offline", "online", "disabled"] = "offline"
+    #: where the trackers write (default: the run folder)
+    dir: str | None = None
+
+
 class TrainSpec(StrictModel):
     steps: PositiveInt = 1000
     #: global batch (split evenly across ranks)
@@ -64,6 +81,16 @@ class TrainSpec(StrictModel):
     #: resume even though this config differs from the checkpoint's (the change is logged in
     #: config_changes.jsonl); otherwise such a resume is an error naming the fields
     allow_config_change: bool = False
+    #: experiment tracking besides metrics.jsonl: any of jsonl, tensorboard, wandb (pip install 'wamcore[tracking]')
+    log: tuple[Literal["jsonl", "tensorboard", "wandb"], ...] = ("jsonl",)
+    tracker: TrackerSpec = TrackerSpec()
+
+    @model_validator(mode="after")
+    def _jsonl_kept(self) -> "TrainSpec":
+        if "jsonl" not in self.log:
+            raise ValueError(f"log={list(self.log)}: metrics.jsonl is the source of truth and is always written; "
+                             "keep 'jsonl' in the list")
+        return self
 
 
 class RunConfig(StrictModel):
@@ -85,8 +112,14 @@ class RunConfig(StrictModel):
         return spec
 
 
-def load_run_config(path: str | Path) -> RunConfig:
+def load_run_config(path: str | Path, overrides: list[str] | None = None) -> RunConfig:
+    """The run config in ``path``, with ``--set KEY=VALUE`` overrides applied and validated."""
     data = read_config_file(path)
+    if overrides:
+        from wamcore.overrides import apply_overrides, parse_overrides, validate
+
+        parsed = parse_overrides(overrides)
+        return validate(RunConfig, apply_overrides(data, parsed, RunConfig), parsed, str(path))
     try:
         return RunConfig.model_validate(data)
     except ValidationError as exc:

@@ -30,6 +30,7 @@ from wamcore.train import distributed as D
 from wamcore.train.checkpoint import load_into, load_optimizer, open_checkpoint, save_checkpoint
 from wamcore.train.config import RunConfig, TrainSpec
 from wamcore.train.precision import MasterWeights
+from wamcore.train.tracking import RESUME_FREE_FIELDS, open_tracker
 
 logger = logging.getLogger(__name__)
 
@@ -157,6 +158,7 @@ def _truncate_metrics(path: Path, upto_step: int) -> None:
 #: fields that do not change what a run computes: they may differ on resume
 RESUME_FREE = {"train.log_every", "train.checkpoint_every", "train.keep_checkpoints", "train.allow_config_change",
                "data.num_workers", "data.frame_cache"}  # none of these changes what is trained
+RESUME_FREE |= RESUME_FREE_FIELDS  # experiment tracking (wamcore.train.tracking)
 
 
 #: dotted old name -> new name of renamed fields, as saved in older checkpoints
@@ -270,6 +272,8 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         atomic_write_json(run_dir / "versions.json", library_versions())
         _truncate_metrics(run_dir / "metrics.jsonl", start)
     D.barrier(info)
+    tracker = open_tracker(spec, run_dir, runner.kind, start, run.model_dump(mode="json"),
+                           configs["policy"].get("observation"), is_main=info.is_main)
 
     wrapped: nn.Module = _LossModule(model, runner)
     if info.enabled:
@@ -306,6 +310,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         if info.is_main:
             if done % spec.log_every == 0 or done == spec.steps or done == start + 1:
                 append_jsonl(metrics_path, row)
+                tracker.log(row)
             bar.update(1)
             bar.set_postfix(loss=f"{row['loss']:.4f}")
         if on_step is not None:
@@ -316,6 +321,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
             D.barrier(info)
         done_here += 1
     bar.close()
+    tracker.close(start + done_here)
     final = checkpoints(run_dir)
     if info.is_main and final:
         logger.info("%s: at step %d of %d; newest checkpoint %s", runner.kind, start + done_here, spec.steps, final[-1])
