@@ -10,6 +10,9 @@ def register(sub) -> None:
     p.add_argument("--size", choices=["default", "ci"], default="default",
                    help="'ci' runs every stage at the smallest size (CI uses it)")
     p.add_argument("--workers", type=int, default=None, help="simulator worker processes")
+    from wamcore.overrides import add_set_arg
+
+    add_set_arg(p)  # keys of the demo's run config (stage2.steps=50, policy.expert.layers=2)
     p.set_defaults(func=run)
 
 
@@ -22,7 +25,8 @@ def run(args) -> int:
         get_adapter_class(args.backbone)
     except UnknownAdapterError as exc:
         raise UsageError(f"--backbone: {exc}") from exc
-    artefacts = run_demo(backbone=args.backbone, out=args.out, size=args.size, workers=args.workers)
+    artefacts = run_demo(backbone=args.backbone, out=args.out, size=args.size, workers=args.workers,
+                         overrides=args.overrides)
     print("demo artefacts:")
     for name, path in artefacts.items():
         print(f"  {name:16s} {path}")

@@ -19,16 +19,27 @@ def register(sub) -> None:
                    help="video frame rate, a divisor of the 20 Hz control rate; only these frames are rendered")
     p.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"], help="offscreen rendering backend")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from wamcore.overrides import add_set_arg
     from wamcore.serve.openpi import add_layout_args
+
+    add_set_arg(p)  # fields of the eval spec (trials_per_task=5, suites.0.tasks=[0,1])
 
     add_layout_args(p)  # how observations map onto an openpi server's keys (--policy-url)
     p.set_defaults(func=run)
 
 
 def build_spec(args):
-    from wamcore.eval.spec import get_preset, load_spec
+    """The eval spec of --spec / --preset with the --set overrides merged (what the folder saves)."""
+    from wamcore.eval.spec import EvalSpec, get_preset, load_spec
 
-    return load_spec(args.spec) if args.spec else get_preset(args.preset or "paper")
+    spec = load_spec(args.spec) if args.spec else get_preset(args.preset or "paper")
+    if not getattr(args, "overrides", None):
+        return spec
+    from wamcore.overrides import apply_overrides, parse_overrides, validate
+
+    parsed = parse_overrides(args.overrides)
+    return validate(EvalSpec, apply_overrides(spec.model_dump(mode="json"), parsed, EvalSpec), parsed,
+                    args.spec or f"preset {args.preset or 'paper'}")
 
 
 def run(args) -> int:

@@ -21,6 +21,9 @@ def register(sub) -> None:
                    help="end stage 2 at this checkpoint step, same config and schedule (rerun without it to go on)")
     r.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"])
     r.add_argument("--no-progress", action="store_true")
+    from wamcore.overrides import add_set_arg
+
+    add_set_arg(r)  # keys of the run config the recipe trains with (stage2.optim.lr_expert=1e-4)
     r.set_defaults(func=run)
     c = own.add_parser("check-placements", help="prove a recording's placements are not evaluation init states")
     c.add_argument("dataset", help="a dataset recorded by wamcore record (placement metadata per episode)")
@@ -54,7 +57,8 @@ def run(args) -> int:
     try:
         result = run_recipe(args.out, args.size, backbone=args.backbone, steps=tuple(args.steps or STEPS),
                             ablate_subgoal=args.ablate_subgoal, mujoco_gl=args.mujoco_gl,
-                            progress=not args.no_progress, stage2_stop_at=args.stage2_stop_at)
+                            progress=not args.no_progress, stage2_stop_at=args.stage2_stop_at,
+                            overrides=args.overrides)
     except WamcoreError:
         raise
     except (ValueError, ValidationError, OSError, RuntimeError) as exc:  # a size, step or folder it cannot use

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from wamcore.cli.flags import add_no_progress
+from wamcore.overrides import add_set_arg
 
 
 def register(sub) -> None:
@@ -14,6 +15,10 @@ def register(sub) -> None:
     add_no_progress(p, "no progress bar")
     p.add_argument("--allow-config-change", action="store_true",
                    help="resume even though the config differs from the checkpoint's (logged in config_changes.jsonl)")
+    add_set_arg(p)
+    p.add_argument("--log", nargs="+", choices=["tensorboard", "wandb"], metavar="TRACKER",
+                   help="also log to these trackers: tensorboard, wandb (the stage's log field; needs "
+                        "pip install 'wamcore[tracking]'); metrics.jsonl is always written")
     p.set_defaults(func=run)
 
 
@@ -43,7 +48,10 @@ def run(args) -> int:
     from wamcore.train.loop import train
     from wamcore.train.stages import Stage1Runner, Stage2Runner
 
-    cfg = load_run_config(args.config)
+    overrides = list(args.overrides)
+    if args.log:
+        overrides.append(f"{args.stage}.log=[jsonl, {', '.join(dict.fromkeys(args.log))}]")
+    cfg = load_run_config(args.config, overrides)
     check_inputs(cfg, args.stage, args.config)
     runner = Stage1Runner() if args.stage == "stage1" else Stage2Runner()
     result = train(cfg, runner, progress=not args.no_progress, allow_config_change=args.allow_config_change)

@@ -103,12 +103,13 @@ trained to succeed, run `wamcore learn run` (README: "Train a policy that works 
 """
 
 
-def run_config(backbone: str, dataset: Path, out: Path, size: DemoSize):
+def run_config(backbone: str, dataset: Path, out: Path, size: DemoSize, overrides: list[str] | None = None):
+    """The demo's run config; ``overrides`` are ``--set KEY=VALUE`` items of the run config."""
     from wamcore.policy.presets import tiny_policy_config
-    from wamcore.train.config import RunConfig
+    from wamcore.train.config import with_overrides
 
     policy = tiny_policy_config(backbone, name=f"demo-{backbone}")
-    return RunConfig.model_validate({
+    return with_overrides({
         "policy": policy.model_dump(mode="json"),
         "data": {"dataset": str(dataset), "delta": size.delta, "val_episodes": size.val_episodes},
         "stage1": {"steps": size.stage1_steps, "batch_size": size.stage1_batch, "output_dir": str(out / "stage1"),
@@ -119,7 +120,7 @@ def run_config(backbone: str, dataset: Path, out: Path, size: DemoSize):
                    "optim": {"lr_backbone": 3e-4, "lr_expert": 3e-4, "lr_world": 3e-4, "lr_mapper": 3e-4},
                    "init_from": str(out / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}"),
                    "device": "auto"},
-    })
+    }, overrides)
 
 
 def feature_picture(policy, dataset: Path, delta: int, out: Path) -> dict:
@@ -150,7 +151,8 @@ def feature_picture(policy, dataset: Path, delta: int, out: Path) -> dict:
 
 
 def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
-             size: Literal["default", "ci"] = "default", workers: int | None = None) -> dict[str, Path]:
+             size: Literal["default", "ci"] = "default", workers: int | None = None,
+             overrides: list[str] | None = None) -> dict[str, Path]:
     from wamcore.data.lerobot import LeRobotDataset
     from wamcore.demo.report import plot_losses
     from wamcore.eval.record import record_dataset
@@ -169,6 +171,7 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     if workers is not None:
         cfg = cfg.model_copy(update={"workers": workers})
     out = Path(out)
+    run = run_config(backbone, out / "dataset", out, cfg, overrides)  # so does a bad --set
     report = out / "report"
     (out / "config").mkdir(parents=True, exist_ok=True)
     report.mkdir(parents=True, exist_ok=True)
@@ -193,12 +196,11 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     t = lap("record", t)
 
     # 2. stage 1
-    run = run_config(backbone, dataset, out, cfg)
     atomic_write_text(out / "config" / "run.json", json.dumps(run.model_dump(mode="json"), indent=2))
     atomic_write_json(out / "config" / "record_spec.json", rec_spec.model_dump(mode="json"))
     atomic_write_json(out / "config" / "eval_spec.json", _eval_spec(cfg).model_dump(mode="json"))
     atomic_write_json(out / "config" / "demo_size.json", {"size": size, **cfg.model_dump(mode="json")})
-    _say(2, total, f"training stage 1 (latent world model) for {cfg.stage1_steps} steps -> {out / 'stage1'}")
+    _say(2, total, f"training stage 1 (latent world model) for {run.stage1.steps} steps -> {out / 'stage1'}")
     runner1 = Stage1Runner()
     s1 = train(run, runner1, progress=True)
     train_pairs, val_pairs = runner1.datasets(run)
@@ -207,7 +209,7 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     t = lap("stage1", t)
 
     # 3. stage 2
-    _say(3, total, f"training stage 2 (policy, backbone {backbone}) for {cfg.stage2_steps} steps -> {out / 'stage2'}")
+    _say(3, total, f"training stage 2 (policy, backbone {backbone}) for {run.stage2.steps} steps -> {out / 'stage2'}")
     s2 = train(run, Stage2Runner(), progress=True)
     t = lap("stage2", t)
 

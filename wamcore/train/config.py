@@ -124,3 +124,18 @@ def load_run_config(path: str | Path, overrides: list[str] | None = None) -> Run
         return RunConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(invalid_message(str(path), "run config", exc, RunConfig)) from exc
+
+
+def with_overrides(base: dict, overrides: list[str] | None, source: str = "--set") -> RunConfig:
+    """A run config a command builds (``learn``, ``demo``) with ``--set`` overrides applied.
+
+    Stage 2 starts from stage 1's last checkpoint: when ``stage1.steps`` or ``stage1.output_dir``
+    is overridden and ``stage2.init_from`` is not, ``init_from`` follows them."""
+    from wamcore.overrides import apply_overrides, parse_overrides, validate
+
+    parsed = parse_overrides(overrides)
+    merged = apply_overrides(base, parsed, RunConfig)
+    s1, s2 = merged.get("stage1") or {}, merged.get("stage2") or {}
+    if s2.get("init_from") and s1.get("output_dir") and not any(k == "stage2.init_from" for k, _ in parsed):
+        s2["init_from"] = str(Path(s1["output_dir"]) / "checkpoints" / f"step-{int(s1.get('steps', 1000)):08d}")
+    return validate(RunConfig, merged, parsed, source)

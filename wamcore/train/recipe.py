@@ -98,9 +98,11 @@ def eval_spec(size: RecipeSize):
         SuiteSpec(name=s.name, tasks=size.tasks, max_steps=s.max_steps).model_dump() for s in spec.suites]})
 
 
-def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_subgoal: bool = False):
+def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_subgoal: bool = False,
+               overrides: list[str] | None = None):
+    """The recipe's run config; ``overrides`` are ``--set KEY=VALUE`` items of the run config."""
     from wamcore.policy.presets import cpu_policy_config
-    from wamcore.train.config import RunConfig
+    from wamcore.train.config import with_overrides
 
     name = f"learn-{backbone}" + ("-no-subgoal" if ablate_subgoal else "")
     policy = cpu_policy_config(backbone, **{**size.policy, "name": name, "condition_on_subgoal": not ablate_subgoal})
@@ -109,7 +111,7 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
     common = {"log_every": 10, "checkpoint_every": size.checkpoint_every, "keep_checkpoints": size.keep_checkpoints,
               "seed": size.seed, "device": "cpu"}
     optim = {"warmup_steps": size.warmup_steps, "schedule": "cosine"}
-    return RunConfig.model_validate({
+    return with_overrides({
         "policy": policy.model_dump(mode="json"),
         "data": {"dataset": str(out / "dataset"), "delta": size.delta, "val_episodes": size.val_episodes,
                  "num_workers": size.num_workers, "frame_cache": str(out / "frame_cache"),
@@ -120,7 +122,7 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
                    "output_dir": str(train_dir / "stage2"),
                    "optim": {**optim, "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
                    "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}")},
-    })
+    }, overrides)
 
 
 def load_size(ref: str) -> RecipeSize:
@@ -141,12 +143,15 @@ def load_size(ref: str) -> RecipeSize:
 
 def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str = "qwen3vl",
                steps: tuple[str, ...] = STEPS, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
-               progress: bool = True, stage2_stop_at: int | None = None) -> dict[str, Any]:
+               progress: bool = True, stage2_stop_at: int | None = None,
+               overrides: list[str] | None = None) -> dict[str, Any]:
     """Run the named recipe steps in order (each resumes); returns what each step reported.
 
     ``stage2_stop_at``: end stage 2 at that step (a checkpoint step) with the full run's config
     and schedule, so the run is the same run's prefix (an ablation compared at a checkpoint);
-    a later call without it goes on to the end."""
+    a later call without it goes on to the end. ``overrides``: ``--set KEY=VALUE`` items of the
+    run config (``stage2.optim.lr_expert=1e-4``, ``policy.expert.layers=6``), merged before any
+    step runs; the merged config is what training saves."""
     from wamcore.eval.record import record_dataset
     from wamcore.eval.runner import run_eval
     from wamcore.scripted import make_scripted_policy
@@ -158,9 +163,10 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     if unknown:
         raise ValueError(f"steps: unknown {unknown}; choose from {list(STEPS)}")
     out = Path(out)
+    run = run_config(out, cfg, backbone, ablate_subgoal, overrides)  # a bad --set fails before any work
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "recipe.json", {"size": cfg.model_dump(mode="json"), "backbone": backbone})
-    run = run_config(out, cfg, backbone, ablate_subgoal)
+    atomic_write_json(out / "recipe.json", {"size": cfg.model_dump(mode="json"), "backbone": backbone,
+                                            "overrides": list(overrides or [])})
     tag = "no_subgoal" if ablate_subgoal else "subgoal"
     report: dict[str, Any] = {}
     timings_path = out / "timings.json"
@@ -192,9 +198,10 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
         def stage2():
             stop = None
             if stage2_stop_at is not None:
-                if stage2_stop_at % cfg.checkpoint_every or not 0 < stage2_stop_at <= cfg.stage2_steps:
+                every, total = run.stage2.checkpoint_every, run.stage2.steps
+                if stage2_stop_at % every or not 0 < stage2_stop_at <= total:
                     raise ValueError(f"stage2_stop_at={stage2_stop_at}: expected a multiple of checkpoint_every="
-                                     f"{cfg.checkpoint_every} in 1..{cfg.stage2_steps}")
+                                     f"{every} in 1..{total}")
                 done = checkpoints(Path(run.stage2.output_dir))
                 stop = max(0, stage2_stop_at - (int(done[-1].name.split("-")[1]) if done else 0))
             return train(run, Stage2Runner(), progress=progress, stop_after=stop).last_metrics
