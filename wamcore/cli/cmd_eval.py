@@ -23,6 +23,8 @@ def register(sub) -> None:
     from wamcore.serve.openpi import add_layout_args
 
     add_set_arg(p)  # fields of the eval spec (trials_per_task=5, suites.0.tasks=[0,1])
+    p.add_argument("--api-key-file", metavar="FILE",
+                   help="--policy-url: send this API key, as openpi's client does (default: $WAMCORE_API_KEY if set)")
 
     add_layout_args(p)  # how observations map onto an openpi server's keys (--policy-url)
     p.set_defaults(func=run)
@@ -57,8 +59,10 @@ def run(args) -> int:
         if args.policy_url:
             from wamcore.serve.client import RemotePolicy
             from wamcore.serve.openpi import layout_from_args
+            from wamcore.serve.server import read_api_key
 
-            policy = RemotePolicy(args.policy_url, layout=layout_from_args(args))
+            policy = RemotePolicy(args.policy_url, layout=layout_from_args(args),
+                                  api_key=read_api_key(args.api_key_file))
             info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name")}
         else:
             policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk)

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 def register(sub) -> None:
     from wamcore.serve.openpi import add_layout_args
-    from wamcore.serve.server import DEFAULT_MAX_FRAME_BYTES, PROTOCOLS
+    from wamcore.serve.server import API_KEY_ENV, DEFAULT_MAX_FRAME_BYTES, PROTOCOLS
 
     p = sub.add_parser("serve", help="serve a policy over a websocket (openpi's protocol, msgpack)")
     p.add_argument("--policy", required=True, help="zero | scripted | module:factory | checkpoint/export folder")
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: local only)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="bind address (default 127.0.0.1: local only); any other needs an API key or --insecure")
     p.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
     p.add_argument("--horizon", type=int, default=8, help="chunk length of the built-in zero policy")
     p.add_argument("--protocol", choices=PROTOCOLS, default="openpi",
@@ -17,6 +18,10 @@ def register(sub) -> None:
                         "wamcore: batched, with episode ids and resets")
     p.add_argument("--max-frame-mb", type=float, default=DEFAULT_MAX_FRAME_BYTES / 2**20,
                    help="largest request frame accepted, MiB (default %(default)g); larger ones close the connection")
+    p.add_argument("--api-key-file", metavar="FILE",
+                   help=f"refuse connections without this key (openpi's api_key; default: ${API_KEY_ENV} if set)")
+    p.add_argument("--insecure", action="store_true",
+                   help="serve a non-loopback --host without an API key (anyone who reaches the port drives the policy)")
     add_layout_args(p)
     p.set_defaults(func=run)
 
@@ -27,10 +32,12 @@ def run(args) -> int:
     from wamcore.errors import UsageError
     from wamcore.eval.policies import resolve_policy
     from wamcore.serve.openpi import layout_from_args
-    from wamcore.serve.server import PolicyServer
+    from wamcore.serve.server import PolicyServer, check_bind, read_api_key
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port: expected 0..65535, got {args.port}")
+    api_key = read_api_key(args.api_key_file)
+    check_bind(args.host, api_key, args.insecure)  # before the policy loads
     try:
         if not args.max_frame_mb > 0:
             raise ValueError(f"--max-frame-mb {args.max_frame_mb}: expected a positive size")
@@ -40,10 +47,11 @@ def run(args) -> int:
         raise UsageError(str(exc)) from exc
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
     server = PolicyServer(policy, host=args.host, port=args.port, protocol=args.protocol, layout=layout,
-                          max_frame_bytes=max(1, int(args.max_frame_mb * 2**20)))
+                          max_frame_bytes=max(1, int(args.max_frame_mb * 2**20)), api_key=api_key,
+                          insecure=args.insecure)
     server.start()  # a port in use fails here at once (ServeError: exit 2)
-    print(f"serving {policy.metadata().get('name', args.policy)} on {server.url} ({args.protocol} protocol)",
-          flush=True)
+    print(f"serving {policy.metadata().get('name', args.policy)} on {server.url} ({args.protocol} protocol, "
+          f"{'API key required' if api_key else 'no API key'})", flush=True)
     try:
         server._thread.join()
     except KeyboardInterrupt:

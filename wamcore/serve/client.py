@@ -29,12 +29,23 @@ class RemotePolicy:
     """
 
     def __init__(self, url: str, open_timeout: float = 30.0, layout: OpenpiLayout | None = None,
-                 action_dim: int = 7, max_frame_bytes: int | None = None):
+                 action_dim: int = 7, max_frame_bytes: int | None = None, api_key: str | None = None):
+        from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
+
+        from wamcore.serve.server import API_KEY_ENV, auth_header
 
         self.url, self.layout = url, layout or OpenpiLayout()
         try:
-            self._ws = connect(url, max_size=max_frame_bytes, open_timeout=open_timeout, compression=None)
+            # the key travels as openpi's client sends it, so openpi servers accept it too
+            self._ws = connect(url, max_size=max_frame_bytes, open_timeout=open_timeout, compression=None,
+                               additional_headers=auth_header(api_key) if api_key else None)
+        except InvalidStatus as exc:
+            status = exc.response.status_code
+            if status in (401, 403):
+                said = "refused the API key" if api_key else f"wants an API key (--api-key-file FILE or {API_KEY_ENV})"
+                raise RemotePolicyError(f"policy server {url} {said} (HTTP {status})") from exc
+            raise RemotePolicyError(f"cannot connect to policy server {url}: HTTP {status}") from exc
         except (OSError, TimeoutError) as exc:
             raise RemotePolicyError(f"cannot connect to policy server {url}: {exc}") from exc
         except Exception as exc:  # websockets' handshake errors (InvalidURI, InvalidStatus, ...)

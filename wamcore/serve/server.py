@@ -17,12 +17,19 @@ request gets ``{"type": "error"}``.
 
 Frames over ``max_frame_bytes`` close the connection with code 1009 (message too big); a
 client that drops the connection is logged as one line.
+
+An API key (``api_key``) is checked on every connection, as openpi's client sends it: the
+``Authorization: Api-Key KEY`` header of the websocket handshake. A connection without it, or
+with another key, is refused with HTTP 401 before any frame is read. A server without a key binds
+only loopback addresses unless ``insecure`` says otherwise (:func:`check_bind`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import hmac
 import http
+import ipaddress
 import logging
 import threading
 import time
@@ -56,14 +63,77 @@ def obs_from_wire(d: dict[str, Any]) -> ObservationBatch:
     return ObservationBatch(**{f: d.get(f) for f in OBS_FIELDS if f in d and d.get(f) is not None})
 
 
-def _healthz(connection, request):
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None
+#: where ``wamcore serve`` and ``wamcore eval --policy-url`` read the API key when no file is named
+API_KEY_ENV = "WAMCORE_API_KEY"
 
 
 class ServeError(WamcoreError, RuntimeError):
-    """The server cannot bind its host:port."""
+    """The server cannot bind its host:port, or may not (a non-loopback address without a key)."""
+
+
+def is_loopback(host: str) -> bool:
+    """127.0.0.0/8, ::1 or ``localhost``; any other name or address may be reachable from elsewhere."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(host: str, api_key: str | None, insecure: bool = False) -> None:
+    """Refuse to serve a non-loopback address without an API key, unless ``insecure``."""
+    if api_key or insecure or is_loopback(host):
+        return
+    raise ServeError(f"--host {host}: not a loopback address, and no API key: anyone who can reach this machine "
+                     f"could drive the policy. Give --api-key-file FILE (or set {API_KEY_ENV}), or pass --insecure "
+                     "to serve without a key on purpose")
+
+
+def read_api_key(path: str | None, env: dict | None = None) -> str | None:
+    """The key in ``path`` (surrounding whitespace dropped), else ``$WAMCORE_API_KEY``, else None."""
+    import os
+    from pathlib import Path
+
+    if path:
+        p = Path(path)
+        try:
+            key = p.read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ServeError(f"--api-key-file {path}: cannot read it ({exc})") from exc
+        if not key:
+            raise ServeError(f"--api-key-file {path}: the file is empty")
+        if any(c.isspace() for c in key):
+            raise ServeError(f"--api-key-file {path}: the key must be one word (no spaces or newlines)")
+        return key
+    key = (os.environ if env is None else env).get(API_KEY_ENV, "").strip()
+    return key or None
+
+
+def auth_header(api_key: str) -> dict[str, str]:
+    """The handshake header openpi's client sends (``WebsocketClientPolicy(api_key=...)``)."""
+    return {"Authorization": f"Api-Key {api_key}"}
+
+
+def _request_gate(healthz: bool, api_key: str | None):
+    """The handshake check: ``GET /healthz`` answers OK (openpi protocol); without the right key
+    every other request is refused with 401."""
+    want = f"Api-Key {api_key}".encode() if api_key else None
+
+    def gate(connection, request):
+        if healthz and request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if want is not None:
+            got = (request.headers.get("Authorization") or "").encode()
+            if not hmac.compare_digest(got, want):
+                peer = "%s:%s" % tuple(connection.remote_address[:2]) if connection.remote_address else "?"
+                log.warning("client %s: %s API key, connection refused (401)", peer, "wrong" if got else "no")
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                          "wamcore serve: missing or wrong API key (send the header "
+                                          "'Authorization: Api-Key KEY')\n")
+        return None
+
+    return gate
 
 
 class PolicyServer:
@@ -71,13 +141,16 @@ class PolicyServer:
 
     def __init__(self, policy: ActionChunkPolicy, host: str = "127.0.0.1", port: int = 8765,
                  protocol: str = "openpi", layout: OpenpiLayout | None = None,
-                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES):
+                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, api_key: str | None = None,
+                 insecure: bool = False):
+        check_bind(host, api_key, insecure)
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol {protocol!r}: expected one of {list(PROTOCOLS)}")
         if not isinstance(max_frame_bytes, int) or max_frame_bytes < 1:
             raise ValueError(f"max_frame_bytes must be a positive integer, got {max_frame_bytes!r}")
         self.policy, self.host, self.port = policy, host, port
         self.protocol, self.layout, self.max_frame_bytes = protocol, layout or OpenpiLayout(), max_frame_bytes
+        self.api_key = api_key
         self._lock = threading.Lock()  # one policy call at a time, whatever the number of clients
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -158,7 +231,7 @@ class PolicyServer:
 
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         async with serve(self._handle, self.host, self.port, max_size=self.max_frame_bytes, compression=None,
-                         process_request=_healthz if self.protocol == "openpi" else None) as server:
+                         process_request=_request_gate(self.protocol == "openpi", self.api_key)) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stop.wait()
