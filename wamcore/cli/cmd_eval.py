@@ -19,6 +19,8 @@ def register(sub) -> None:
                    help="video frame rate, a divisor of the 20 Hz control rate; only these frames are rendered")
     p.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"], help="offscreen rendering backend")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--report", action="store_true",
+                   help="at the end, write the rollout report (one HTML page) to OUT/report/index.html")
     from wamcore.overrides import add_set_arg
     from wamcore.serve.openpi import add_layout_args
 
@@ -76,4 +78,17 @@ def run(args) -> int:
     except (ValueError, OSError) as exc:  # --workers, --video-fps, or an --out it cannot write
         raise UsageError(str(exc)) from exc
     print(summary_markdown(summary))
+    if args.policy:
+        from pathlib import Path
+
+        from wamcore.train.tracking import log_eval_summary
+
+        if (Path(args.policy) / "config.json").is_file() and log_eval_summary(args.policy, summary):
+            print(f"eval summary logged to the tracker run of {Path(args.policy).parent.parent}")
+    if args.report:
+        from pathlib import Path
+
+        from wamcore.eval.report import build_report
+
+        print(f"report: {build_report(args.out, Path(args.out) / 'report')}")
     return 0

@@ -210,6 +210,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     spec = eval_spec(cfg)
     if "eval" in steps:
         from wamcore.policy.runtime import load_policy
+        from wamcore.train.tracking import log_eval_summary
 
         def evaluate():
             found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
@@ -223,10 +224,12 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
                 curve = step != max(found) and cfg.curve_trials is not None
                 use = spec.model_copy(update={"trials_per_task": min(cfg.curve_trials, spec.trials_per_task)}) \
                     if curve else spec
-                rows[step] = run_eval(load_policy(found[step]), use, folder, workers=cfg.sim_workers,
-                                      video=step == max(found), video_fps=cfg.video_fps, progress=progress,
-                                      mujoco_gl=mujoco_gl,
-                                      policy_info={"policy": str(found[step]), "name": run.policy.name})["pooled"]
+                summary = run_eval(load_policy(found[step]), use, folder, workers=cfg.sim_workers,
+                                   video=step == max(found), video_fps=cfg.video_fps, progress=progress,
+                                   mujoco_gl=mujoco_gl,
+                                   policy_info={"policy": str(found[step]), "name": run.policy.name})
+                log_eval_summary(found[step], summary)  # to the stage-2 tracker run, when it has one
+                rows[step] = summary["pooled"]
             return rows
 
         timed(f"eval_{tag}", evaluate)
