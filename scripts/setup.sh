@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Set up a fresh machine: system packages for offscreen MuJoCo rendering, the pinned heavy
+# Set up a fresh machine: system packages for offscreen MuJoCo rendering and Chromium (the
+# rollout report's browser tests, wamcore report --screenshot), the pinned heavy
 # dependencies in the base interpreter, and .venv (which sees them) with wamcore, the three
 # first-party adapters and the example adapter installed editable.
 set -euo pipefail
@@ -8,7 +9,7 @@ PY="${PYTHON:-python3}"
 
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
   need=""
-  for p in libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libglib2.0-0; do
+  for p in libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libglib2.0-0 chromium chromium-driver; do
     dpkg -s "$p" >/dev/null 2>&1 || need="$need $p"
   done
   if [ -n "$need" ]; then

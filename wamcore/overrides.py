@@ -78,22 +78,23 @@ def known_paths(model: Any, prefix: str = "") -> list[str]:
     return out
 
 
-def nearest(unknown: str, prefix: str, model: Any) -> str | None:
-    """The known path most like ``prefix + unknown``: a close sibling first (``stepz`` ->
-    ``steps``), else a deeper field whose name resembles or starts with it (``lr`` ->
-    ``optim.lr_backbone``)."""
-    siblings = list(model.model_fields)
-    close = difflib.get_close_matches(unknown, siblings, n=1, cutoff=0.6)
+def nearest(unknown: str, prefix: str, model: Any) -> list[str]:
+    """The known paths most like ``prefix + unknown``: a close sibling first (``stepz`` ->
+    ``steps``), else the deeper fields whose names start with it (``lr`` -> ``optim.lr_backbone``,
+    ``optim.lr_expert``, ...), else the one whose name resembles it most."""
+    close = difflib.get_close_matches(unknown, list(model.model_fields), n=1, cutoff=0.6)
     if close:
-        return prefix + close[0]
+        return [prefix + close[0]]
+    paths = known_paths(model)
+    starts = [p for p in paths if p.rsplit(".", 1)[-1].startswith(unknown)]
+    if starts:
+        return [prefix + p for p in starts[:6]]
     best, score = None, 0.0
-    for path in known_paths(model):
-        last = path.rsplit(".", 1)[-1]
-        s = difflib.SequenceMatcher(None, unknown, last).ratio() + (0.5 if last.startswith(unknown) else 0.0)
-        s -= 0.01 * path.count(".")
+    for path in paths:
+        s = difflib.SequenceMatcher(None, unknown, path.rsplit(".", 1)[-1]).ratio() - 0.01 * path.count(".")
         if s > score:
             best, score = path, s
-    return prefix + best if best is not None and score >= 0.5 else None
+    return [prefix + best] if best is not None and score >= 0.5 else []
 
 
 def check_path(key: str, model: Any, namespace: str = "") -> None:
@@ -106,8 +107,8 @@ def check_path(key: str, model: Any, namespace: str = "") -> None:
             return  # below a free-form value (a dict of anything): the model validates it
         field = current.model_fields.get(part)
         if field is None:
-            hint = nearest(part, done, current)
-            known = f"did you mean {namespace}{hint}?" if hint else f"known: {', '.join(current.model_fields)}"
+            hints = [namespace + h for h in nearest(part, done, current)]
+            known = f"did you mean {' or '.join(hints)}?" if hints else f"known: {', '.join(current.model_fields)}"
             raise OverrideError(f"--set {namespace}{key}: unknown key {namespace}{done}{part} ({known})")
         done += part + "."
         kind = _container(field.annotation)
