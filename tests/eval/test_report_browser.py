@@ -121,3 +121,36 @@ def test_the_report_command_writes_one_page(tmp_path, capsys):
     text = (tmp_path / "r" / "index.html").read_text()
     assert text.count("<tr class='failure'") == 98 and text.count("<tr class='success'") == 2
     assert "<link" not in text and "src='http" not in text and '<script src' not in text
+
+
+@needs_chromium
+def test_eval_report_end_to_end_with_a_keyed_server(browser, tmp_path, capsys):
+    """A real closed-loop run: a keyed policy server, `wamcore eval --policy-url --api-key-file
+    --set ... --video --report`, and the page it writes, in the browser."""
+    from wamcore.eval.policies import ZeroPolicy
+    from wamcore.eval.spec import EvalSpec, SuiteSpec
+    from wamcore.serve import PolicyServer
+
+    spec = EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=(0,), max_steps=8),), trials_per_task=1,
+                    render_size=64, policy_image_size=64, hard_reset=False)
+    (tmp_path / "spec.json").write_text(spec.to_json())
+    (tmp_path / "key").write_text("s3cret")
+    server = PolicyServer(ZeroPolicy(horizon=8), port=0, api_key="s3cret").start()
+    out = tmp_path / "out"
+    try:
+        assert main(["eval", "--policy-url", server.url, "--api-key-file", str(tmp_path / "key"),
+                     "--spec", str(tmp_path / "spec.json"), "--set", "trials_per_task=2", "--out", str(out),
+                     "--video", "--report", "--no-progress"]) == 0
+    finally:
+        server.stop()
+    assert f"report: {out / 'report' / 'index.html'}" in capsys.readouterr().out
+    assert json.loads((out / "eval_spec.json").read_text())["trials_per_task"] == 2  # the merged spec is saved
+    browser.open(out / "report" / "index.html")
+    assert browser.errors == []
+    assert browser.evaluate("Number(document.querySelector('#pooled [data-count=episodes]').textContent)") == 2
+    assert sorted(_select(browser, "failure")) == ["libero_object/0/0", "libero_object/0/1"]  # the zero policy
+    state = browser.evaluate(
+        "(async () => { const v = document.querySelector('video'); await v.play(); "
+        "await new Promise(r => setTimeout(r, 300)); return {t: v.currentTime, error: v.error && v.error.code}; })()",
+        await_promise=True)
+    assert state["error"] is None and state["t"] > 0, state

@@ -80,6 +80,22 @@ def test_a_resumed_run_continues_the_same_tracker_run(synthetic_dataset, run_fac
     assert any(h.get("eval/pooled/successes") == 1 and h["_step"] == 4 for h in runs[-1]["history"])
 
 
+def test_stage2_logs_the_stage1_health_report_of_the_run_it_starts_from(synthetic_dataset, run_factory, tmp_path):
+    from wamcore.train.stages import Stage2Runner
+
+    run = run_factory(synthetic_dataset, tmp_path, stage1={"steps": 2})
+    s1 = train(run, Stage1Runner(), progress=False).final_checkpoint
+    (tmp_path / "stage1" / "stage1_health.json").write_text(json.dumps({"ok": False, "posterior_collapse": 0.9}))
+    run2 = run_factory(synthetic_dataset, tmp_path, adapter="qwen3vl", stage1={"steps": 2},
+                       stage2={"init_from": str(s1), "allow_random_teacher": False, "steps": 2, "log": ["jsonl", "tensorboard"]})
+    train(run2, Stage2Runner(), progress=False)
+    acc, loss = _tb_scalars(tmp_path / "stage2" / "tensorboard", "loss")
+    assert [v for _, v in loss] == pytest.approx([r["loss"] for r in _jsonl(tmp_path / "stage2" / "metrics.jsonl")])
+    _, collapse = _tb_scalars(tmp_path / "stage2" / "tensorboard", "stage1_health/posterior_collapse")
+    assert [v for _, v in collapse] == pytest.approx([0.9])
+    assert "observation/text_summary" in acc.Tags()["tensors"]
+
+
 def test_a_run_without_a_tracker_logs_nothing_for_the_eval(synthetic_dataset, run_factory, tmp_path):
     run = run_factory(synthetic_dataset, tmp_path, stage1={"steps": 2})
     train(run, Stage1Runner(), progress=False)
