@@ -16,7 +16,7 @@ from wamcore.train.tracking import log_eval_summary, open_tracker
 pytest.importorskip("tensorboard", reason="the tracking extra: pip install 'wamcore[tracking]'")
 pytest.importorskip("wandb", reason="the tracking extra: pip install 'wamcore[tracking]'")
 
-from tests.train.wandb_records import offline_runs  # noqa: E402
+from wandb_records import offline_runs  # noqa: E402  (tests/train is on sys.path: no __init__.py)
 
 TRACKED = {"log": ["jsonl", "tensorboard", "wandb"],
            "tracker": {"project": "wamcore-test", "run_name": "s1", "tags": ["ci", "tiny"], "mode": "offline"}}
