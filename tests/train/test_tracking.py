@@ -76,7 +76,7 @@ def test_a_resumed_run_continues_the_same_tracker_run(synthetic_dataset, run_fac
     assert [s for s, _ in loss_after] == [1, 2, 3, 4]  # reopening for the eval purges nothing
     runs = offline_runs(run_dir)
     assert len({r["id"] for r in runs}) == 1
-    assert runs[-1]["summary"]["eval_summary"] == summary
+    assert runs[-1]["summary"]["eval_summary"] == {"checkpoint_step": 4, **summary}
     assert any(h.get("eval/pooled/successes") == 1 and h["_step"] == 4 for h in runs[-1]["history"])
 
 

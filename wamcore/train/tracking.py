@@ -211,7 +211,7 @@ def log_eval_summary(checkpoint: str | Path, summary: dict, name: str = "eval") 
     spec = TrainSpec.model_validate({"output_dir": str(run_dir), "log": state["log"], "tracker": state["tracker"]})
     tracker = Tracker(_open(spec, run_dir, "eval", step, {}, purge=False))
     tracker.log(eval_numbers(summary, name), step)
-    tracker.document(f"{name}_summary", summary, step)
+    tracker.document(f"{name}_summary", {"checkpoint_step": step, **summary}, step)  # the latest evaluated
     tracker.close(step)
     return True
 
