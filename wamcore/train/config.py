@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, PositiveFloat, PositiveInt, ValidationError, model_validator
+from pydantic import Field, NonNegativeInt, PositiveFloat, PositiveInt, ValidationError, model_validator
 
 from wamcore.errors import invalid_message
 from wamcore.policy.config import ConfigError, PolicyConfig, read_config_file
@@ -42,6 +42,40 @@ class OptimSpec(StrictModel):
     grad_clip: PositiveFloat = 1.0
     warmup_steps: int = Field(default=0, ge=0)
     schedule: Literal["constant", "cosine"] = "constant"
+
+
+class HealthSpec(StrictModel):
+    """The health report written at every checkpoint (``stage1_health.json`` /
+    ``stage2_health.json`` beside the metrics; wamcore.world.health), from held-out episodes."""
+
+    #: None: when data.val_episodes > 0 (else a warning says it is skipped); True: required
+    #: (no held-out episodes is then an error); False: off
+    check: bool | None = None
+    #: held-out pairs the report is computed on (evenly spaced over the held-out episodes)
+    max_pairs: PositiveInt = 512
+    #: training pairs the stage-1 linear probe (z -> action chunk) is fitted on
+    probe_pairs: PositiveInt = 2048
+    #: stage 1 ends with an error (CollapsedLatentError) when fewer dims are active ...
+    min_active_dims: int = Field(default=2, ge=0)
+    #: ... or the decoder's future error with the true z exceeds this times the shuffled-z error
+    max_true_over_shuffled: PositiveFloat = 0.95
+    #: keep a stage-1 run whose latent is unused (saved with the run)
+    allow_collapsed_latent: bool = False
+
+
+class AugmentSpec(StrictModel):
+    """Stage-2 image augmentation, at training time only (inference never sees it). Stage 1
+    trains on cached frozen features, so it has none."""
+
+    #: random shift (DrQ): pad every view by this many pixels (edge replicated) and crop back
+    #: at a random offset per sample; the main view's future frame gets the same offset
+    random_shift: NonNegativeInt = 0
+    #: brightness and contrast each scaled by a factor drawn from [1 - j, 1 + j] per sample
+    color_jitter: float = Field(default=0.0, ge=0.0, lt=1.0)
+
+    @property
+    def enabled(self) -> bool:
+        return self.random_shift > 0 or self.color_jitter > 0
 
 
 #: where training metrics go; JSONL (metrics.jsonl) is always written and stays the source of truth
@@ -81,6 +115,8 @@ class TrainSpec(StrictModel):
     #: resume even though this config differs from the checkpoint's (the change is logged in
     #: config_changes.jsonl); otherwise such a resume is an error naming the fields
     allow_config_change: bool = False
+    health: HealthSpec = HealthSpec()
+    augment: AugmentSpec = AugmentSpec()
     #: experiment tracking besides metrics.jsonl: any of jsonl, tensorboard, wandb (pip install 'wamcore[tracking]')
     log: tuple[Literal["jsonl", "tensorboard", "wandb"], ...] = ("jsonl",)
     tracker: TrackerSpec = TrackerSpec()

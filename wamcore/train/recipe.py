@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, PositiveInt
 
@@ -44,6 +44,8 @@ class RecipeSize(StrictModel):
     anchored: tuple[str, ...] = ("basket_1",)
     image_size: PositiveInt = 64
     render_size: PositiveInt = 128
+    #: how recorded frames are stored: "image" is lossless (training sees what evaluation feeds)
+    camera_dtype: Literal["video", "image"] = "image"
     delta: PositiveInt = 8
     val_episodes: int = 2
     stage1_steps: PositiveInt = 3000
@@ -152,7 +154,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     a later call without it goes on to the end. ``overrides``: ``--set KEY=VALUE`` items of the
     run config (``stage2.optim.lr_expert=1e-4``, ``policy.expert.layers=6``), merged before any
     step runs; the merged config is what training saves."""
-    from wamcore.eval.record import record_dataset
+    from wamcore.eval.record import RecordOptions, record_dataset
     from wamcore.eval.runner import run_eval
     from wamcore.scripted import make_scripted_policy
     from wamcore.train.loop import checkpoints, train
@@ -183,6 +185,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     if "record" in steps:
         timed("record", lambda: {k: v for k, v in record_dataset(
             make_scripted_policy(), record_spec(cfg), out / "dataset", workers=cfg.sim_workers,
+            options=RecordOptions(camera_dtype=cfg.camera_dtype),
             progress=progress, mujoco_gl=mujoco_gl).items() if k != "eval"})
     if "check" in steps:
         from wamcore.eval.placements import check_heldout

@@ -109,6 +109,9 @@ class Stage1Model(nn.Module):
             raise SpecError(f"the vision encoder gives {self.encoder.num_tokens} tokens of {self.encoder.feature_dim}, "
                             f"world.num_tokens={policy.world.num_tokens}, world.feature_dim={policy.world.feature_dim}")
         self.world = LatentWorldModel(policy.world)
+        # Delta s is divided by this in the state term (its spread over the training pairs,
+        # set by the runner; saved with the checkpoint)
+        self.register_buffer("delta_state_scale", torch.ones(max(policy.world.state_dim, 1)))
         self.normalizer: Normalizer | None = None
         self.cache: FeatureCache | None = None
 
@@ -162,7 +165,29 @@ class Stage1Runner:
                                             state_key=run.policy.action.state_key, episodes=eps, frames=frames)
         self._datasets = (_WithDelta(make(train_eps), run.data.delta),
                           _WithDelta(make(val_eps), run.data.delta) if val_eps else None)
+        self._run, self._val_eps = run, val_eps
+        if model.world.state_head is not None and run.policy.world.state_delta_scale == "train_std":
+            model.delta_state_scale.copy_(delta_state_scale(ds, run.policy.action.state_key, train_eps,
+                                                            run.data.delta))
         return model
+
+    def health(self, model: Stage1Model, step: int, spec: TrainSpec):
+        """(report, line, error or None) of this checkpoint; None when the check is off."""
+        from wamcore.world.health import collapse_message, collapse_reasons, stage1_line
+
+        if not health_wanted(spec, self._val_eps, "stage1"):
+            return None
+        train_ds, val_ds = self._datasets
+        report = stage1_health(model, train_ds, val_ds, step, spec.health)
+        reasons = collapse_reasons(report, spec.health.min_active_dims, spec.health.max_true_over_shuffled)
+        report["collapsed"] = bool(reasons)
+        report["allow_collapsed_latent"] = spec.health.allow_collapsed_latent
+        error = None
+        if reasons:
+            from wamcore.world.health import CollapsedLatentError
+
+            error = CollapsedLatentError(collapse_message(report, reasons, f"{spec.output_dir} step {step}"))
+        return report, stage1_line(report), error
 
     def datasets(self, run: RunConfig):
         assert self._datasets is not None, "build() first"
@@ -179,14 +204,108 @@ class Stage1Runner:
         pred_ds = delta = mask = None
         if model.world.state_head is not None:
             s_t = batch["state"].to(dev)
-            delta = batch["delta_state"].to(dev)
+            delta = batch["delta_state"].to(dev) / model.delta_state_scale
             mask = torch.ones_like(delta, dtype=torch.bool)
             pred_ds = model.world.state_head(s_t, z)
         parts = stage1_loss(pred, h_f, pred_ds, delta, mask, post.mu, post.logvar, model.world.spec)
-        return {"loss": parts["total"], "future": parts["future"], "state": parts["state"], "kl": parts["kl"]}
+        # logged under what they compute (the future term is SmoothL1, not an MSE)
+        return {"loss": parts["total"], "future_smooth_l1": parts["future"], "state_mse": parts["state"],
+                "kl": parts["kl"]}
 
     def normalization(self, model: Stage1Model) -> dict | None:
         return model.normalizer.to_json() if model.normalizer is not None else None
+
+
+def delta_state_scale(ds: LeRobotDataset, state_key: str, episodes: list[int], delta: int) -> torch.Tensor:
+    """Per-dimension standard deviation of s_{t+Delta} - s_t over the training pairs (floored
+    so a constant dimension is not blown up)."""
+    import numpy as np
+
+    states = ds.column(state_key)
+    deltas = []
+    for e in episodes:
+        lo, hi = ds.episode_range(e)
+        if hi - lo > delta:
+            deltas.append(states[lo + delta:hi] - states[lo:hi - delta])
+    if not deltas:
+        return torch.ones(states.shape[1])
+    std = torch.from_numpy(np.concatenate(deltas).astype(np.float64).std(0))
+    return std.clamp_min(max(float(std.max()) * 1e-3, 1e-8)).float()
+
+
+def health_wanted(spec: TrainSpec, val_eps: list[int], kind: str) -> bool:
+    """Whether this stage's health report runs; asked for without held-out episodes is an error."""
+    check = spec.health.check
+    if check is False:
+        return False
+    if not val_eps:
+        if check:
+            raise ConfigError(f"{kind}.health.check is true but data.val_episodes is 0: the health report is "
+                              "computed on held-out episodes; set data.val_episodes >= 1")
+        if not getattr(health_wanted, f"_warned_{kind}", False):
+            import logging
+
+            logging.getLogger(__name__).warning(
+                "%s: no held-out episodes (data.val_episodes = 0), so the latent's health is not checked", kind)
+            setattr(health_wanted, f"_warned_{kind}", True)
+        return False
+    return True
+
+
+def _even(n: int, k: int) -> list[int]:
+    """k indices spread evenly over range(n) (all of them when k >= n)."""
+    if k >= n:
+        return list(range(n))
+    return sorted({int(i * n / k) for i in range(k)})
+
+
+@torch.no_grad()
+def _stage1_pass(model: "Stage1Model", ds, idx: list[int], batch_size: int = 64):
+    from wamcore.data.windows import collate
+
+    out: dict[str, list] = {k: [] for k in ("mu", "logvar", "h_t", "h_f", "state", "delta", "actions", "ep", "fr")}
+    for lo in range(0, len(idx), batch_size):
+        samples = [ds[i] for i in idx[lo:lo + batch_size]]
+        if "actions" not in samples[0]:
+            raise ValueError("stage-1 health: the samples carry no actions (the probe needs the action chunk)")
+        batch = collate(samples)
+        h_t, h_f, post, _, _ = model.posterior_and_prediction(batch, None)
+        out["mu"].append(post.mu.float().cpu())
+        out["logvar"].append(post.logvar.float().cpu())
+        out["h_t"].append(h_t.float().cpu())
+        out["h_f"].append(h_f.float().cpu())
+        out["state"].append(batch["state"].float())
+        out["delta"].append(batch["delta_state"].float())
+        out["actions"].append(batch["actions"].float())
+        out["ep"].extend(int(e) for e in batch["episode_index"])
+        out["fr"].extend(int(f) for f in batch["frame_index"])
+    return {k: (torch.cat(v) if k not in ("ep", "fr") else v) for k, v in out.items()}
+
+
+@torch.no_grad()
+def stage1_health(model: "Stage1Model", train_ds, val_ds, step: int, health) -> dict:
+    """The stage-1 health report (wamcore.world.health.stage1_report) of ``model``."""
+    from wamcore.world.health import HealthError, probe_r2, shuffled_partner, stage1_report
+
+    if val_ds is None or len(val_ds) == 0:
+        raise HealthError("stage-1 health needs held-out pairs (data.val_episodes >= 1)")
+    dev = model.encoder.mean.device
+    val = _stage1_pass(model, val_ds, _even(len(val_ds), health.max_pairs))
+    tr = _stage1_pass(model, train_ds, _even(len(train_ds), health.probe_pairs))
+    world = model.world
+    decode = lambda h, z: world.decoder(h.to(dev), z.to(dev)).float().cpu()  # noqa: E731
+    partner = shuffled_partner(val["ep"], val["fr"], min_gap=4 * int(val_ds[0]["delta"]))
+    probe = probe_r2(tr["mu"], tr["actions"], val["mu"], val["actions"])
+    state = None
+    if world.state_head is not None:
+        scale = model.delta_state_scale.cpu()
+        target = val["delta"] / scale
+        pred = world.state_head(val["state"].to(dev), val["mu"].to(dev)).float().cpu()
+        err, zero = float((pred - target).pow(2).mean()), float(target.pow(2).mean())
+        state = {"mse": err, "zero_change_mse": zero, "ratio": err / zero if zero > 0 else float("nan"),
+                 "units": "Delta s / its training-pair std per dimension"}
+    return stage1_report(mu=val["mu"], logvar=val["logvar"], h_t=val["h_t"], h_future=val["h_f"], decode=decode,
+                         partner=partner, probe=probe, state=state, step=step, episodes=val["ep"])
 
 
 class _WithDelta(torch.utils.data.Dataset):
@@ -224,11 +343,49 @@ def load_stage1_world(policy: WorldActionPolicy, path: str | Path) -> None:
                                   "from this policy's vision encoder")
 
 
+def shift_images(images: torch.Tensor, offsets: torch.Tensor, pad: int) -> torch.Tensor:
+    """Each (H, W, 3) uint8 image padded by ``pad`` pixels (edge replicated) and cropped back at
+    its (dy, dx) offset in [0, 2 pad]: the content moves by (pad - dy, pad - dx) pixels."""
+    x = images.permute(0, 3, 1, 2).float()
+    h, w = x.shape[-2:]
+    x = torch.nn.functional.pad(x, (pad, pad, pad, pad), mode="replicate")
+    out = torch.stack([x[i, :, int(dy):int(dy) + h, int(dx):int(dx) + w] for i, (dy, dx) in enumerate(offsets)])
+    return out.permute(0, 2, 3, 1).round().clamp(0, 255).to(images.dtype)
+
+
+def jitter_images(images: torch.Tensor, factors: torch.Tensor) -> torch.Tensor:
+    """Brightness then contrast (around each image's mean) scaled per sample by factors (B, 2)."""
+    x = images.float() * factors[:, 0].view(-1, 1, 1, 1).to(images.device)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * factors[:, 1].view(-1, 1, 1, 1).to(images.device) + mean
+    return x.round().clamp(0, 255).to(images.dtype)
+
+
+def augment_batch(s2: Stage2Batch, aug, shift_u: torch.Tensor, jitter_u: torch.Tensor) -> Stage2Batch:
+    """The training-time augmentation of ``stage2.augment``, from uniform draws (B, 2) each: every
+    view gets the sample's shift and colour factors, the main view's future frame too (so the
+    subgoal target moves with the input)."""
+    from dataclasses import replace
+
+    images = dict(s2.obs.images)
+    future = s2.future_image
+    if aug.random_shift:
+        offsets = (shift_u * (2 * aug.random_shift + 1)).floor().long().clamp_max(2 * aug.random_shift)
+        images = {v: shift_images(x, offsets, aug.random_shift) for v, x in images.items()}
+        future = shift_images(future, offsets, aug.random_shift)
+    if aug.color_jitter:
+        factors = 1.0 + aug.color_jitter * (2.0 * jitter_u - 1.0)
+        images = {v: jitter_images(x, factors) for v, x in images.items()}
+        future = jitter_images(future, factors)
+    return replace(s2, obs=replace(s2.obs, images=images), future_image=future)
+
+
 class Stage2Runner:
     kind = "stage2"
 
     def __init__(self):
         self._datasets: tuple[Any, Any] | None = None
+        self._augment = None
         self.param_counts: dict | None = None
         self.observation: ObservationSpec | None = None
 
@@ -245,6 +402,11 @@ class Stage2Runner:
         if unread:
             raise SpecError(f"policy.views has {unread}, which adapter {run.policy.backbone.adapter!r} does not "
                             f"read (it reads {list(policy.adapter.supported_views)})")
+        if spec.augment.random_shift:
+            small = min(min(hw) for hw in self.observation.image_hw.values())
+            if 2 * spec.augment.random_shift >= small:
+                raise ConfigError(f"stage2.augment.random_shift={spec.augment.random_shift}: a shift must be below "
+                                  f"half the smallest image side ({small} px, data.image_size / the cameras)")
         if spec.init_from:
             load_stage1_world(policy, spec.init_from)
         self.param_counts = policy.apply_freeze()
@@ -258,7 +420,18 @@ class Stage2Runner:
         make = lambda eps: ChunkWindowDataset(ds, window, normalizer=policy.normalizer, episodes=eps,  # noqa: E731
                                               frames=frames)
         self._datasets = (make(train_eps), make(val_eps) if val_eps else None)
+        self._val_eps = val_eps
+        self._augment = spec.augment
         return policy
+
+    def health(self, model: WorldActionPolicy, step: int, spec: TrainSpec):
+        """(report, line, None): the stage-2 health report; stage 2 never stops on it."""
+        from wamcore.world.health import stage2_line
+
+        if not health_wanted(spec, self._val_eps, "stage2"):
+            return None
+        report = stage2_health(model, self._datasets[1], step, spec.health)
+        return report, stage2_line(report), None
 
     def datasets(self, run: RunConfig):
         assert self._datasets is not None, "build() first"
@@ -279,6 +452,7 @@ class Stage2Runner:
     def losses(self, model: WorldActionPolicy, batch: dict, noise: StepNoise) -> dict[str, torch.Tensor]:
         dev = next(model.expert.parameters()).device
         s2 = Stage2Batch.from_collated(batch, dev)
+        aug = self._augment
         e = model.config.expert
         n = model.config.loss.num_noise_samples
         b = s2.actions.shape[0]
@@ -286,6 +460,8 @@ class Stage2Runner:
         times = flow.sample_time(noise.global_batch * n, e.noise_at, e.time_sampling, e.time_beta_alpha,
                                  e.time_beta_beta, generator=noise.gen)
         t = times.view(noise.global_batch, n)[noise.rank * b : (noise.rank + 1) * b].reshape(-1).to(dev)
+        if aug is not None and aug.enabled:  # drawn after the flow noise: runs without it are unchanged
+            s2 = augment_batch(s2, aug, noise.uniform(2), noise.uniform(2))
         # divide by the global number of valid futures (per rank), so DDP's mean is the global batch's
         count = s2.future_valid.sum().to(torch.float64)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
@@ -295,3 +471,77 @@ class Stage2Runner:
 
     def normalization(self, model: WorldActionPolicy) -> dict | None:
         return model.normalizer.to_json()
+
+
+@torch.no_grad()
+def stage2_health(policy: WorldActionPolicy, val_ds, step: int, health, batch_size: int = 32) -> dict:
+    """The stage-2 health report (wamcore.world.health.stage2_report) on held-out windows whose
+    future frame is valid: the mapper's z_hat against the frozen teacher's z*, and the subgoal."""
+    from wamcore.data.windows import collate
+    from wamcore.world.health import HealthError, shuffled_partner, stage2_report
+
+    if val_ds is None or len(val_ds) == 0:
+        raise HealthError("stage-2 health needs held-out windows (data.val_episodes >= 1)")
+    idx = [i for i in _even(len(val_ds), 4 * health.max_pairs)]
+    dev = next(policy.expert.parameters()).device
+    acc: dict[str, list] = {k: [] for k in ("z_hat", "z_star", "h_t", "h_f")}
+    eps, frs = [], []
+    was = policy.training
+    policy.eval()
+    try:
+        for lo in range(0, len(idx), batch_size):
+            if sum(len(x) for x in acc["z_hat"]) >= health.max_pairs:
+                break
+            batch = collate([val_ds[i] for i in idx[lo:lo + batch_size]])
+            s2 = Stage2Batch.from_collated(batch, dev)
+            keep = s2.future_valid.cpu()
+            if not bool(keep.any()):
+                continue
+            out = policy.adapter(s2.obs)
+            z_hat = policy.mapper(out.latent_action_states.float())
+            h_t = policy.encoder(s2.obs.images[MAIN_VIEW])
+            h_f = policy.encoder(s2.future_image)
+            z_star = policy.world.teacher(h_t, h_f).mu
+            for k, v in (("z_hat", z_hat), ("z_star", z_star), ("h_t", h_t), ("h_f", h_f)):
+                acc[k].append(v.float().cpu()[keep])
+            eps.extend(int(e) for e, k in zip(batch["episode_index"], keep) if k)
+            frs.extend(int(f) for f, k in zip(batch["frame_index"], keep) if k)
+    finally:
+        policy.train(was)
+    if not acc["z_hat"]:
+        raise HealthError("stage-2 health: no held-out window has a valid future frame (episodes shorter than Delta)")
+    t = {k: torch.cat(v)[: health.max_pairs] for k, v in acc.items()}
+    eps, frs = eps[: len(t["z_hat"])], frs[: len(t["z_hat"])]
+    decode = lambda h, z: policy.world.decoder(h.to(dev), z.to(dev)).float().cpu()  # noqa: E731
+    partner = shuffled_partner(eps, frs, min_gap=4 * int(val_ds.config.delta))
+    return stage2_report(z_hat=t["z_hat"], z_star=t["z_star"], h_t=t["h_t"], h_future=t["h_f"], decode=decode,
+                         partner=partner, step=step, episodes=eps)
+
+
+def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_episodes: int | None = None) -> dict:
+    """The health report of a saved stage-1 or stage-2 checkpoint, on the held-out episodes of
+    ``dataset`` (default: the one it was trained on) split as ``val_episodes`` (default: as in
+    training). Builds the stage's runner from the checkpoint's own config."""
+    from wamcore.train.config import RunConfig
+
+    ckpt = open_checkpoint(path)
+    kind = ckpt.kind
+    data = dict(ckpt.meta["data"])
+    if dataset is not None:
+        data["dataset"] = str(dataset)
+    if val_episodes is not None:
+        data["val_episodes"] = int(val_episodes)
+    if int(data.get("val_episodes", 0)) < 1:
+        raise ConfigError(f"{ckpt.path / 'config.json'}: data.val_episodes is {data.get('val_episodes', 0)}: the health "
+                          "report is computed on held-out episodes; give --val-episodes N (N >= 1)")
+    policy = {k: v for k, v in ckpt.meta["policy"].items() if k != "observation"}
+    train_spec = {**ckpt.meta["train"], "init_from": None, "allow_random_teacher": True,
+                  "health": {**ckpt.meta["train"].get("health", {}), "check": True}}
+    run = RunConfig.model_validate({"policy": policy, "data": data, kind: train_spec})
+    runner = Stage1Runner() if kind == "stage1" else Stage2Runner()
+    spec = run.stage(kind)
+    model = runner.build(run, spec)
+    load_into(model, ckpt.weights(), ckpt.path / "model.safetensors")
+    model.eval()
+    report, line, _ = runner.health(model, ckpt.step, spec)
+    return {"kind": kind, "checkpoint": str(ckpt.path), "line": line, **report}

@@ -6,9 +6,9 @@ the project, run name, tags and W&B mode. Both are the optional extra ``wamcore[
 imported only when a run asks for them.
 
 What goes to the tracker besides the metrics: the run config (as validated, overrides
-merged), the observation contract, the Stage-1 health report (``stage1_health.json`` in the
-run folder, and for stage 2 in the folder of the stage-1 run it starts from) and the
-evaluation summaries of the run's checkpoints (:func:`log_eval_summary`).
+merged), the observation contract, the health reports (the stage's own ``<kind>_health.json``
+in the run folder, and for stage 2 the ``stage1_health.json`` of the stage-1 run it starts
+from) and the evaluation summaries of the run's checkpoints (:func:`log_eval_summary`).
 
 A resumed run continues the same tracker run: ``tracking.json`` in the run folder keeps the
 W&B run id (reopened with ``resume="allow"``), and TensorBoard purges the events after the
@@ -28,7 +28,7 @@ from wamcore.io import atomic_write_json
 logger = logging.getLogger(__name__)
 
 STATE_FILE = "tracking.json"
-HEALTH_FILE = "stage1_health.json"
+HEALTH_FILE = "stage1_health.json"  # a stage's own report is <kind>_health.json (wamcore.train.loop)
 #: train-spec fields that change no computation: a resume may change them
 RESUME_FREE_FIELDS = {"train.log"} | {f"train.tracker.{k}" for k in ("project", "run_name", "tags", "mode", "dir")}
 
@@ -119,8 +119,8 @@ class _WandB:
 class Tracker:
     """The trackers of one training run (none when the spec logs only JSONL)."""
 
-    def __init__(self, backends: list, run_dir: Path | None = None):
-        self.backends, self.run_dir = backends, run_dir
+    def __init__(self, backends: list, run_dir: Path | None = None, kind: str = "stage1"):
+        self.backends, self.run_dir, self.kind = backends, run_dir, kind
 
     def log(self, row: dict, step: int | None = None) -> None:
         if not self.backends:
@@ -135,16 +135,16 @@ class Tracker:
         """A report (config, contract, health, eval summary) as text, with its numbers as scalars."""
         for b in self.backends:
             b.document(name, obj, step)
-            numbers = _flat_numbers(obj, name) if name in ("stage1_health",) else {}
+            numbers = _flat_numbers(obj, name) if name.endswith("_health") else {}
             if numbers:
                 b.log(numbers, step)
 
     def close(self, step: int = 0) -> None:
         if not self.backends:
             return
-        health = self.run_dir / HEALTH_FILE if self.run_dir is not None else None
-        if health is not None and health.is_file():  # written during or after the stage-1 run
-            self.document("stage1_health", json.loads(health.read_text()), step)
+        health = self.run_dir / f"{self.kind}_health.json" if self.run_dir is not None else None
+        if health is not None and health.is_file():  # the stage's health report, of its last checkpoint
+            self.document(f"{self.kind}_health", json.loads(health.read_text()), step)
         for b in self.backends:
             b.close()
         self.backends = []
@@ -180,7 +180,7 @@ def open_tracker(spec, run_dir: Path, kind: str, start_step: int, run_config: di
         return Tracker([])
     run_dir = Path(run_dir)
     tracker = Tracker(_open(spec, run_dir, kind, start_step, {"run": run_config, "observation": observation}),
-                      run_dir)
+                      run_dir, kind)
     at = start_step + 1  # the first step this call logs
     tracker.document("run_config", run_config, at)
     if observation is not None:
