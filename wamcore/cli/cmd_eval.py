@@ -21,16 +21,31 @@ def register(sub) -> None:
                    help="video frame rate, a divisor of the 20 Hz control rate; only these frames are rendered")
     p.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"], help="offscreen rendering backend")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--report", action="store_true",
+                   help="at the end, write the rollout report (one HTML page) to OUT/report/index.html")
+    from wamcore.overrides import add_set_arg
     from wamcore.serve.openpi import add_layout_args
+
+    add_set_arg(p)  # fields of the eval spec (trials_per_task=5, suites.0.tasks=[0,1])
+    p.add_argument("--api-key-file", metavar="FILE",
+                   help="--policy-url: send this API key, as openpi's client does (default: $WAMCORE_API_KEY if set)")
 
     add_layout_args(p)  # how observations map onto an openpi server's keys (--policy-url)
     p.set_defaults(func=run)
 
 
 def build_spec(args):
-    from wamcore.eval.spec import get_preset, load_spec
+    """The eval spec of --spec / --preset with the --set overrides merged (what the folder saves)."""
+    from wamcore.eval.spec import EvalSpec, get_preset, load_spec
 
-    return load_spec(args.spec) if args.spec else get_preset(args.preset or "paper")
+    spec = load_spec(args.spec) if args.spec else get_preset(args.preset or "paper")
+    if not getattr(args, "overrides", None):
+        return spec
+    from wamcore.overrides import apply_overrides, parse_overrides, validate
+
+    parsed = parse_overrides(args.overrides)
+    return validate(EvalSpec, apply_overrides(spec.model_dump(mode="json"), parsed, EvalSpec), parsed,
+                    args.spec or f"preset {args.preset or 'paper'}")
 
 
 def run(args) -> int:
@@ -48,8 +63,10 @@ def run(args) -> int:
         if args.policy_url:
             from wamcore.serve.client import RemotePolicy
             from wamcore.serve.openpi import layout_from_args
+            from wamcore.serve.server import read_api_key
 
-            policy = RemotePolicy(args.policy_url, layout=layout_from_args(args))
+            policy = RemotePolicy(args.policy_url, layout=layout_from_args(args),
+                                  api_key=read_api_key(args.api_key_file))
             info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name")}
         else:
             policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision)
@@ -64,4 +81,17 @@ def run(args) -> int:
     except (ValueError, OSError) as exc:  # --workers, --video-fps, or an --out it cannot write
         raise UsageError(str(exc)) from exc
     print(summary_markdown(summary))
+    if args.policy:
+        from pathlib import Path
+
+        from wamcore.train.tracking import log_eval_summary
+
+        if (Path(args.policy) / "config.json").is_file() and log_eval_summary(args.policy, summary):
+            print(f"eval summary logged to the tracker run of {Path(args.policy).parent.parent}")
+    if args.report:
+        from pathlib import Path
+
+        from wamcore.eval.report import build_report
+
+        print(f"report: {build_report(args.out, Path(args.out) / 'report')}")
     return 0

@@ -78,6 +78,23 @@ class AugmentSpec(StrictModel):
         return self.random_shift > 0 or self.color_jitter > 0
 
 
+#: where training metrics go; JSONL (metrics.jsonl) is always written and stays the source of truth
+LOG_TARGETS = ("jsonl", "tensorboard", "wandb")
+
+
+class TrackerSpec(StrictModel):
+    """The experiment tracker's run (TensorBoard and W&B; see wamcore.train.tracking)."""
+
+    project: str = Field(default="wamcore", min_length=1)
+    #: default: the stage and the run folder's name
+    run_name: str | None = None
+    tags: tuple[str, ...] = ()
+    #: W&B's mode: offline writes the run under the run folder for a later ``wandb sync``
+    mode: Literal["offline", "online", "disabled"] = "offline"
+    #: where the trackers write (default: the run folder)
+    dir: str | None = None
+
+
 class TrainSpec(StrictModel):
     steps: PositiveInt = 1000
     #: global batch (split evenly across ranks)
@@ -100,6 +117,16 @@ class TrainSpec(StrictModel):
     allow_config_change: bool = False
     health: HealthSpec = HealthSpec()
     augment: AugmentSpec = AugmentSpec()
+    #: experiment tracking besides metrics.jsonl: any of jsonl, tensorboard, wandb (pip install 'wamcore[tracking]')
+    log: tuple[Literal["jsonl", "tensorboard", "wandb"], ...] = ("jsonl",)
+    tracker: TrackerSpec = TrackerSpec()
+
+    @model_validator(mode="after")
+    def _jsonl_kept(self) -> "TrainSpec":
+        if "jsonl" not in self.log:
+            raise ValueError(f"log={list(self.log)}: metrics.jsonl is the source of truth and is always written; "
+                             "keep 'jsonl' in the list")
+        return self
 
 
 class RunConfig(StrictModel):
@@ -121,9 +148,30 @@ class RunConfig(StrictModel):
         return spec
 
 
-def load_run_config(path: str | Path) -> RunConfig:
+def load_run_config(path: str | Path, overrides: list[str] | None = None) -> RunConfig:
+    """The run config in ``path``, with ``--set KEY=VALUE`` overrides applied and validated."""
     data = read_config_file(path)
+    if overrides:
+        from wamcore.overrides import apply_overrides, parse_overrides, validate
+
+        parsed = parse_overrides(overrides)
+        return validate(RunConfig, apply_overrides(data, parsed, RunConfig), parsed, str(path))
     try:
         return RunConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(invalid_message(str(path), "run config", exc, RunConfig)) from exc
+
+
+def with_overrides(base: dict, overrides: list[str] | None, source: str = "--set") -> RunConfig:
+    """A run config a command builds (``learn``, ``demo``) with ``--set`` overrides applied.
+
+    Stage 2 starts from stage 1's last checkpoint: when ``stage1.steps`` or ``stage1.output_dir``
+    is overridden and ``stage2.init_from`` is not, ``init_from`` follows them."""
+    from wamcore.overrides import apply_overrides, parse_overrides, validate
+
+    parsed = parse_overrides(overrides)
+    merged = apply_overrides(base, parsed, RunConfig)
+    s1, s2 = merged.get("stage1") or {}, merged.get("stage2") or {}
+    if s2.get("init_from") and s1.get("output_dir") and not any(k == "stage2.init_from" for k, _ in parsed):
+        s2["init_from"] = str(Path(s1["output_dir"]) / "checkpoints" / f"step-{int(s1.get('steps', 1000)):08d}")
+    return validate(RunConfig, merged, parsed, source)

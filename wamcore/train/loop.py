@@ -30,6 +30,7 @@ from wamcore.train import distributed as D
 from wamcore.train.checkpoint import load_into, load_optimizer, open_checkpoint, save_checkpoint
 from wamcore.train.config import RunConfig, TrainSpec
 from wamcore.train.precision import MasterWeights
+from wamcore.train.tracking import RESUME_FREE_FIELDS, open_tracker
 
 logger = logging.getLogger(__name__)
 
@@ -159,6 +160,7 @@ RESUME_FREE = {"train.log_every", "train.checkpoint_every", "train.keep_checkpoi
                "data.num_workers", "data.frame_cache"}  # none of these changes what is trained
 RESUME_FREE |= {f"train.health.{k}" for k in ("check", "max_pairs", "probe_pairs", "min_active_dims",
                                               "max_true_over_shuffled", "allow_collapsed_latent")}
+RESUME_FREE |= RESUME_FREE_FIELDS  # experiment tracking (wamcore.train.tracking)
 
 
 #: dotted old name -> new name of renamed fields, as saved in older checkpoints
@@ -281,6 +283,8 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         atomic_write_json(run_dir / "versions.json", library_versions())
         _truncate_metrics(run_dir / "metrics.jsonl", start)
     D.barrier(info)
+    tracker = open_tracker(spec, run_dir, runner.kind, start, run.model_dump(mode="json"),
+                           configs["policy"].get("observation"), is_main=info.is_main)
 
     wrapped: nn.Module = _LossModule(model, runner)
     if info.enabled:
@@ -317,6 +321,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         if info.is_main:
             if done % spec.log_every == 0 or done == spec.steps or done == start + 1:
                 append_jsonl(metrics_path, row)
+                tracker.log(row)
             bar.update(1)
             bar.set_postfix(loss=f"{row['loss']:.4f}")
         if on_step is not None:
@@ -329,10 +334,12 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
             D.barrier(info)
             if collapsed is not None:
                 bar.close()
+                tracker.close(done)
                 D.shutdown(info)
                 raise collapsed
         done_here += 1
     bar.close()
+    tracker.close(start + done_here)
     if done_here == 0 and start == spec.steps and info.is_main:
         # a finished run resumed: its verdict stands again (a collapsed stage 1 is not passed on)
         collapsed = _health(runner, model, start, run_dir, spec)
