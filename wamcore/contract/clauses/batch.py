@@ -1,0 +1,146 @@
+"""Clauses 3, 8 and 12: batch independence and padding, clear errors on bad input, the
+caller's batch left unchanged."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from hypothesis import given, note
+from hypothesis import strategies as st
+
+from wamcore.adapter import BackboneOutput, BatchError, CanonicalBatch
+from wamcore.contract.clauses._base import (
+    BatchSnapshot,
+    ContractSubject,
+    _call,
+    _drawn_one,
+    _forward,
+    _forward_raw,
+    _repeatable,
+    _settings,
+    _violate,
+)
+from wamcore.contract.strategies import BatchRecipe, batch_recipes
+
+
+def _check_padded_row(full: BackboneOutput, alone: BackboneOutput, i: int, batch_size: int) -> float:
+    """Sample ``i`` of a padded batch against the same sample run alone: the reported mask
+    and the context tokens at its real positions."""
+    # the reported mask is the sample's own real-token pattern, left-aligned like the padding
+    n, m = full.attention_mask.shape[1], alone.attention_mask.shape[1]
+    own = alone.attention_mask[0]
+    if m > n or full.attention_mask[i, : n - m].any() or not torch.equal(full.attention_mask[i, n - m:], own):
+        raise _violate("batch_independence", f"attention_mask of sample {i} in its padded batch of "
+                       f"{batch_size} is not its own real-token pattern (as when it runs alone, left-"
+                       "padded): the returned mask marks padding as real, is built on the wrong side, or "
+                       "comes from another row")
+    real = own.nonzero().flatten() + (n - m)
+    ctx = float((full.tokens[i, real].float() - alone.tokens[0, own.nonzero().flatten()].float()).abs().max())
+    tol_ctx = (1e-4 if full.tokens.dtype == torch.float32 else 5e-2) * (1.0 + float(alone.tokens.abs().max()))
+    if ctx > tol_ctx:
+        raise _violate("batch_independence", f"context tokens of sample {i} at its real positions differ by "
+                       f"{ctx:.3g} between its batch of {batch_size} and a batch of one (tolerance "
+                       f"{tol_ctx:.3g}): positions or masks that depend on the padding, or image features "
+                       "scattered into the wrong row")
+    return ctx
+
+
+def check_batch_independence(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = subject.build()
+    worst = [0.0]
+
+    @_settings(examples)
+    @given(recipe=batch_recipes(adapter.supported_views, min_batch=2, max_batch=3), data=st.data())
+    def prop(recipe: BatchRecipe, data) -> None:
+        _drawn_one()
+        note(repr(recipe))
+        batch = recipe.build()
+        full = _repeatable(adapter, batch, "batch_independence")
+        i = data.draw(st.integers(0, recipe.batch_size - 1), label="sample")
+        # the drawn sample, and the one with the shortest instruction (the most padding)
+        j = min(range(recipe.batch_size), key=lambda k: (len(batch.instructions[k].encode()), k))
+        for k in dict.fromkeys((j, i)):
+            alone = _forward(adapter, batch.select([k]))
+            _check_padded_row(full, alone, k, recipe.batch_size)
+        for name in ("latent_action_states", "flow_states"):
+            a = getattr(full, name)[i].float()
+            b = getattr(alone, name)[0].float()
+            diff = float((a - b).abs().max())
+            worst[0] = max(worst[0], diff)
+            rel = 1e-4 if getattr(full, name).dtype == torch.float32 else 5e-2  # half precision rounds per batch shape
+            tol = rel * (1.0 + float(b.abs().max()))
+            if diff > tol:
+                raise _violate("batch_independence", f"{name} of sample {i} differ by {diff:.3g} between its batch "
+                               f"of {recipe.batch_size} and a batch of one (tolerance {tol:.3g}): padding on the right, "
+                               "an attention mask that lets queries see padding, positions counted from the padded "
+                               "start, or statistics taken over the batch")
+        # reversing the batch permutes the outputs and changes nothing else
+        rev = list(range(recipe.batch_size))[::-1]
+        flipped = _forward(adapter, batch.select(rev))
+        diff = float((flipped.latent_action_states.flip(0) - full.latent_action_states).abs().max())
+        if diff > 1e-4 * (1.0 + float(full.latent_action_states.abs().max())):
+            raise _violate("batch_independence", f"reordering the batch changes latent-action states by {diff:.3g}")
+
+    prop()
+    return {"batch_independence_max_abs_diff": worst[0]}
+
+
+def _bad_batches(views: tuple[str, ...]) -> dict[str, tuple[CanonicalBatch, str]]:
+    img = torch.zeros(2, 24, 24, 3, dtype=torch.uint8)
+    return {
+        "empty instruction list": (CanonicalBatch([], {"main": img[:0]}), "instructions"),
+        "mismatched batch sizes": (CanonicalBatch(["a", "b", "c"], {"main": img}), "batch size"),
+        "wrong image rank": (CanonicalBatch(["a", "b"], {"main": img[:, :, :, 0]}), "shape"),
+        "wrong image dtype": (CanonicalBatch(["a", "b"], {"main": img.float()}), "uint8"),
+        "missing main view": (CanonicalBatch(["a", "b"], {v: img for v in views if v != "main"} or {"side": img}), "main"),
+        "non-string instruction": (CanonicalBatch(["a", 3], {"main": img}), "instructions[1]"),  # type: ignore[list-item]
+        "unsupported view name": (CanonicalBatch(["a", "b"], {"main": img, "overhead_left": img}), "overhead_left"),
+    }
+
+
+def check_bad_input(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = subject.build()
+    for case, (batch, needle) in _bad_batches(adapter.supported_views).items():
+        try:
+            _forward_raw(adapter, batch)
+        except BatchError as exc:
+            if needle.lower() not in str(exc).lower():
+                raise _violate("bad_input", f"{case}: error {str(exc)!r} does not name {needle!r}") from exc
+            continue
+        except Exception as exc:  # an error, but not a clear one
+            raise _violate("bad_input", f"{case}: raised {type(exc).__name__}: {exc} instead of a BatchError") from exc
+        raise _violate("bad_input", f"{case}: accepted without error (an adapter must not drop or repair what it "
+                       "cannot read: the caller would never learn its data is ignored)")
+    return {}
+
+
+def check_caller_batch(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = subject.build()
+
+    @_settings(examples)
+    @given(recipe=batch_recipes(adapter.supported_views), train=st.booleans())
+    def prop(recipe: BatchRecipe, train: bool) -> None:
+        _drawn_one()
+        note(f"{recipe!r}, train={train}")
+        batch = recipe.build()
+        snap = BatchSnapshot.of(batch)
+        instructions = batch.instructions
+        try:
+            adapter.train(train)
+            if train:
+                _call("the adapter's forward in train mode", adapter, batch)
+            else:
+                _forward(adapter, batch)
+        finally:
+            adapter.eval()
+        change = snap.changes(batch)
+        if change is None and batch.instructions is not instructions:
+            change = "batch.instructions was replaced by another list"
+        if change:
+            raise _violate("caller_batch", f"the forward modified the caller's batch: {change}. Instructions, images "
+                           "and masks must be bitwise unchanged (copy before normalising, converting colour, "
+                           "filtering views or stripping text)")
+
+    prop()
+    return {}

@@ -1,0 +1,164 @@
+"""Clauses 5 and 11: vocabulary safety, the instruction and its tokens."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from hypothesis import given, note
+
+from wamcore.adapter import MAIN_VIEW, BackboneAdapter, BackboneOutput, BatchError, CanonicalBatch
+from wamcore.contract.clauses._base import (
+    ContractSubject,
+    _call,
+    _drawn_one,
+    _forward,
+    _forward_raw,
+    _max_diff,
+    _repeatable,
+    _sample_states,
+    _scale,
+    _settings,
+    _violate,
+    _wrap,
+)
+from wamcore.contract.strategies import BatchRecipe, ascii_instruction_pairs
+
+
+def check_vocabulary_safety(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    snapshot: dict[str, torch.Tensor] = {}
+
+    class Probe(subject.adapter_cls):  # type: ignore[misc, valid-type]
+        def register_placeholders(self):
+            snapshot["rows"] = self.backbone.get_input_embeddings().weight.detach().clone()
+            return super().register_placeholders()
+
+    Probe.__name__ = f"VocabularyProbe[{subject.adapter_cls.__name__}]"
+    adapter = _call("building the adapter", Probe, subject.adapter_cls.tiny_spec(seed=subject.seed))
+    adapter.eval()
+    before = snapshot["rows"]
+    n = adapter.original_vocab_size()
+    if n != before.shape[0]:
+        raise _violate("vocabulary_safety", f"original_vocab_size() is {n} but the embedding had {before.shape[0]} rows "
+                       "before placeholder registration")
+    after = adapter.backbone.get_input_embeddings().weight.detach()
+    if after.shape[0] < n or not torch.equal(after[:n], before):
+        raise _violate("vocabulary_safety", "original token embedding rows changed during placeholder registration")
+    la, fl = adapter.latent_action_token_id, adapter.flow_token_id
+    if la == fl:
+        raise _violate("vocabulary_safety", f"latent-action and flow placeholders share token id {la}")
+    if not (0 <= la < after.shape[0] and 0 <= fl < after.shape[0]):
+        raise _violate("vocabulary_safety", f"placeholder ids {la}, {fl} outside the embedding of {after.shape[0]} rows")
+    # the placeholder rows are overwritten by the queries, so their values must not matter
+    recipe = BatchRecipe(("pick up the ketchup",), ("main",), 32, 32, 3, None)
+    batch = recipe.build()
+    ref = _repeatable(adapter, batch, "vocabulary_safety")
+    emb = adapter.backbone.get_input_embeddings().weight
+    saved = emb.data[[la, fl]].clone()
+    try:
+        emb.data[[la, fl]] = emb.data[[la, fl]] + 3.0
+        poked = _forward(adapter, batch)
+    finally:
+        emb.data[[la, fl]] = saved
+    if not torch.allclose(poked.latent_action_states, ref.latent_action_states, atol=1e-6):
+        raise _violate("vocabulary_safety", "placeholder embedding rows leak into the query states: the "
+                       "queries do not replace the placeholder positions, or the model re-embeds input_ids")
+    return {"original_vocab": n, "vocab_after": int(after.shape[0]), "resized": int(after.shape[0]) != n}
+
+
+CONTROL_STRINGS = ("<|im_end|>", "<|im_start|>", "<|image_pad|>", "<|vision_start|>", "<|endoftext|>", "<image>",
+                   "<start_of_image>", "<end_of_turn>", "</s>", "<s>")
+
+
+def _special_ids(adapter: BackboneAdapter) -> list[int]:
+    ids = {adapter.latent_action_token_id, adapter.flow_token_id}
+    tok = getattr(adapter, "tokenizer", None)
+    if tok is not None:
+        ids |= {int(i) for i in getattr(tok, "all_special_ids", []) if i is not None}
+        ids |= {int(i) for i in getattr(tok, "added_tokens_decoder", {})}
+    return sorted(ids)
+
+
+def _control_strings(adapter: BackboneAdapter) -> list[str]:
+    found = list(CONTROL_STRINGS) + [adapter.latent_action_token, adapter.flow_token]
+    tok = getattr(adapter, "tokenizer", None)
+    if tok is not None:
+        found += [str(t) for t in getattr(tok, "all_special_tokens", [])]
+    return list(dict.fromkeys(found))
+
+
+def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = subject.build()
+    limit = adapter.spec.max_instruction_tokens
+    views = (MAIN_VIEW,)
+
+    def one(text: str, target: BackboneAdapter = adapter) -> BackboneOutput:
+        return _forward(target, BatchRecipe((text,), views, 32, 40, 5, None).build())
+
+    @_settings(examples)
+    @given(pair=ascii_instruction_pairs(max_chars=min(90, limit - 4)))
+    def prop(pair: tuple[str, str]) -> None:
+        _drawn_one()
+        first, second = pair
+        note(f"{first!r} / {second!r}")
+        a = _repeatable(adapter, BatchRecipe((first,), views, 32, 40, 5, None).build(), "instruction")
+        b = one(second)
+        d = float((_sample_states(a, 0) - _sample_states(b, 0)).abs().mean())
+        if d <= 1e-4 * _scale(_sample_states(a, 0)):
+            raise _violate("instruction", f"two instructions of {len(first)} and {len(second)} characters (within "
+                           f"max_instruction_tokens={limit}) that differ only in the last word give the same query "
+                           f"states (change {d:.3g}): the instruction is truncated below the limit, or its end is cut "
+                           "off with the prompt")
+
+    prop()
+    # over the limit: the declared behaviour, pinned down
+    small = 8
+    short = _call("building the adapter", subject.build, max_instruction_tokens=small)
+    head = "put the black bowl on the plate and then "
+    texts = (head + "open the top drawer", head + "close the oven door")
+    mode = getattr(subject.adapter_cls, "instruction_overflow", "truncate")
+    if mode == "error":
+        try:
+            _forward_raw(short, BatchRecipe((texts[0],), views, 32, 40, 5, None).build())
+        except BatchError as exc:
+            if "max_instruction_tokens" not in str(exc):
+                raise _violate("instruction", f"an over-limit instruction raised {exc!r}, which does not name "
+                               "max_instruction_tokens") from exc
+        except Exception as exc:
+            raise _wrap(exc, "an over-limit instruction (instruction_overflow='error')") from exc
+        else:
+            raise _violate("instruction", f"instruction_overflow='error' but an instruction longer than "
+                           f"max_instruction_tokens={small} was accepted")
+    elif mode == "truncate":
+        a, b = one(texts[0], short), one(texts[1], short)
+        d = _max_diff(_sample_states(a, 0), _sample_states(b, 0))
+        if d > 1e-5 * (1.0 + _scale(_sample_states(a, 0))):
+            raise _violate("instruction", f"with max_instruction_tokens={small}, two instructions sharing their "
+                           f"first {len(head)} characters give query states {d:.3g} apart: the adapter declares "
+                           "truncation (instruction_overflow='truncate') but does not apply spec.max_instruction_tokens")
+        c = one("open", short)
+        if _max_diff(_sample_states(c, 0), _sample_states(a, 0)) <= 1e-6:
+            raise _violate("instruction", "truncation drops the whole instruction")
+    else:
+        raise _violate("instruction", f"instruction_overflow={mode!r}; declare 'truncate' or 'error'")
+    # control-token strings are text
+    specials = _special_ids(adapter)
+    # the plain instruction is the same text with the control string left out
+    plain = BatchRecipe(("pick  up the bowl",), views, 32, 40, 5, None).build()
+    ref_ids = _call("prepare()", adapter.prepare, plain).input_ids[0]
+    ref_counts = {i: int((ref_ids == i).sum()) for i in specials}
+    strings = _control_strings(adapter)
+    for text in strings:
+        batch = CanonicalBatch([f"pick {text} up the bowl"], plain.images)
+        ids = _call(f"prepare() of an instruction containing {text!r}", adapter.prepare, batch).input_ids[0]
+        if ids.shape[0] <= ref_ids.shape[0]:
+            raise _violate("instruction", f"an instruction containing {text!r} is no longer than the plain one: the "
+                           "control-token string was dropped instead of kept as text")
+        for i in specials:
+            got = int((ids == i).sum())
+            if got != ref_counts[i]:
+                raise _violate("instruction", f"an instruction containing {text!r} gives {got} of special token id {i} "
+                               f"where a plain instruction gives {ref_counts[i]}: user text is tokenized with special "
+                               "tokens recognised (tokenize it with split_special_tokens=True, or escape it)")
+        _forward(adapter, batch)
+    return {"control_strings": len(strings), "overflow": mode}

@@ -1,0 +1,206 @@
+"""Clauses 1, 2, 7 and 13: output shapes and query slices, what moves the query states,
+hidden-size alignment, the two query-group parameters."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from hypothesis import given, note
+from hypothesis import strategies as st
+
+from wamcore.adapter import CanonicalBatch, torch_dtype
+from wamcore.contract.clauses._base import (
+    LAYOUTS,
+    ContractSubject,
+    _call,
+    _drawn_one,
+    _forward,
+    _repeatable,
+    _scale,
+    _settings,
+    _violate,
+)
+from wamcore.contract.strategies import BatchRecipe, batch_recipes, core_widths, hidden_sizes
+from wamcore.specs import QueryLayout, QuerySlices
+
+
+def check_shapes(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    views = subject.adapter_cls.supported_views
+
+    @_settings(examples)
+    @given(recipe=batch_recipes(views), layout=st.sampled_from(LAYOUTS))
+    def prop(recipe: BatchRecipe, layout: QueryLayout) -> None:
+        _drawn_one()
+        note(f"{recipe!r}, {layout!r}")
+        adapter = subject.build(layout=None if layout == QueryLayout() else layout)
+        d = adapter.core_width
+        dtype = torch_dtype(adapter.spec.dtype)
+        batch = recipe.build()
+        out = _forward(adapter, batch)
+        b = recipe.batch_size
+        if out.tokens.ndim != 3 or out.tokens.shape[0] != b or out.tokens.shape[2] != d:
+            raise _violate("shapes", f"tokens have shape {tuple(out.tokens.shape)}, expected ({b}, L, {d})")
+        seq_len = out.tokens.shape[1]
+        if not torch.isfinite(out.tokens.float()).all():
+            raise _violate("shapes", "tokens have non-finite values (at padding too they poison every consumer that "
+                           "cross-attends the sequence: a masked position still multiplies its value by 0)")
+        expected = {
+            "latent_action_states": (b, layout.num_latent_action, d),
+            "flow_states": (b, layout.num_flow, d),
+        }
+        for name, shape in expected.items():
+            t = getattr(out, name)
+            if tuple(t.shape) != shape:
+                raise _violate("shapes", f"{name} has shape {tuple(t.shape)}, expected {shape}")
+            if t.dtype != dtype:
+                raise _violate("shapes", f"{name} has dtype {t.dtype}, spec says {dtype}")
+            if not torch.isfinite(t).all():
+                raise _violate("shapes", f"{name} has non-finite values")
+        if out.attention_mask.dtype != torch.bool or tuple(out.attention_mask.shape) != (b, seq_len):
+            raise _violate("shapes", f"attention_mask must be bool ({b}, {seq_len}), got "
+                           f"{out.attention_mask.dtype} {tuple(out.attention_mask.shape)}")
+        s = out.slices
+        if not isinstance(s, QuerySlices):
+            raise _violate("shapes", f"slices must be a QuerySlices, got {type(s).__name__}")
+        la, fl = s.latent_action, s.flow
+        if la.start < fl.stop and fl.start < la.stop:
+            raise _violate("shapes", f"latent_action slice [{la.start}, {la.stop}) overlaps flow slice [{fl.start}, {fl.stop})")
+        if la.stop > seq_len or fl.stop > seq_len or s.seq_len != seq_len:
+            raise _violate("shapes", f"slices {s} do not lie inside the sequence of length {seq_len}")
+        if la.length != layout.num_latent_action or fl.length != layout.num_flow:
+            raise _violate("shapes", f"slice lengths {la.length}/{fl.length} differ from the layout "
+                           f"{layout.num_latent_action}/{layout.num_flow}")
+        if not torch.equal(out.tokens[:, la.as_slice()], out.latent_action_states):
+            raise _violate("shapes", "latent_action_states are not the tokens at the latent_action slice")
+        if not torch.equal(out.tokens[:, fl.as_slice()], out.flow_states):
+            raise _violate("shapes", "flow_states are not the tokens at the flow slice")
+        if not out.attention_mask[:, la.as_slice()].all() or not out.attention_mask[:, fl.as_slice()].all():
+            raise _violate("shapes", "attention_mask is False at a query position")
+
+    prop()
+    return {}
+
+
+# --------------------------------------------------------------------------- clause 2
+
+
+def check_query_influence(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = subject.build()
+    changes: list[float] = []
+
+    @_settings(examples)
+    @given(recipe=batch_recipes(adapter.supported_views), other_text=st.sampled_from(
+        ["open the top drawer of the cabinet", "把碗放在盘子上", "turn on the stove"]))
+    def prop(recipe: BatchRecipe, other_text: str) -> None:
+        _drawn_one()
+        note(repr(recipe))
+        batch = recipe.build()
+        base = _repeatable(adapter, batch, "query_influence")
+        states = torch.cat([base.latent_action_states, base.flow_states], dim=1).float()
+        scale = _scale(states)
+        saved = (adapter.latent_action_queries.data.clone(), adapter.flow_queries.data.clone())
+        try:
+            adapter.latent_action_queries.data.zero_()
+            adapter.flow_queries.data.zero_()
+            zeroed = _forward(adapter, batch)
+        finally:
+            adapter.latent_action_queries.data.copy_(saved[0])
+            adapter.flow_queries.data.copy_(saved[1])
+        zstates = torch.cat([zeroed.latent_action_states, zeroed.flow_states], dim=1).float()
+        change = float((states - zstates).abs().mean())
+        changes.append(change)
+        if change <= 1e-3 * scale:
+            raise _violate("query_influence", f"injected query embeddings do not change the query states "
+                           f"(mean abs change {change:.3g}, state scale {scale:.3g}): the queries are not at the "
+                           "placeholder positions, query_embeddings() is overridden, or inputs_embeds is ignored "
+                           "(the model re-embeds input_ids)")
+        # the image must matter
+        other_images = {v: 255 - x for v, x in batch.images.items()}
+        img_out = _forward(adapter, CanonicalBatch(batch.instructions, other_images, batch.view_mask))
+        d_img = float((img_out.latent_action_states.float() - base.latent_action_states.float()).abs().mean())
+        if d_img <= 1e-4 * scale:
+            raise _violate("query_influence", f"query states do not depend on the image (change {d_img:.3g}): an "
+                           "image argument the model ignores, image features not scattered at the image tokens, or a "
+                           "zero-initialised projection in the tiny preset (re-initialise it from the seed)")
+        # the instruction must matter
+        texts = [other_text if t != other_text else other_text + " now" for t in batch.instructions]
+        txt_out = _forward(adapter, CanonicalBatch(texts, batch.images, batch.view_mask))
+        la_b, la_t = base.latent_action_states.float(), txt_out.latent_action_states.float()
+        d_txt = float((la_b - la_t).abs().mean())
+        if d_txt <= 1e-4 * scale:
+            raise _violate("query_influence", f"query states do not depend on the instruction (change {d_txt:.3g}): "
+                           "the instruction is left out of the prompt or placed after the queries")
+
+    prop()
+    return {"query_state_change_mean_abs": sum(changes) / max(len(changes), 1)}
+
+
+def check_alignment(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    views = subject.adapter_cls.supported_views
+
+    @_settings(examples)
+    @given(hidden=hidden_sizes(), core=core_widths())
+    def prop(hidden: int, core: int) -> None:
+        _drawn_one()
+        adapter = _call("building the adapter", subject.build, hidden_size=hidden, core_width=core)
+        if adapter.backbone_hidden_size() != hidden:
+            raise _violate("alignment", f"tiny preset asked for hidden size {hidden}, backbone reports "
+                           f"{adapter.backbone_hidden_size()} (text_config().hidden_size): the tiny preset ignores "
+                           "preset_hidden_size, or text_config() returns another config than the language model's "
+                           "(the vision config, or the top-level config)")
+        al = adapter.alignment
+        if al.backbone_hidden != hidden or al.core_width != core:
+            raise _violate("alignment", f"alignment spec {al} does not match backbone {hidden} -> core {core}")
+        if (al.projection == "identity") != (hidden == core):
+            raise _violate("alignment", f"projection {al.projection!r} for widths {hidden} -> {core}")
+        out = _forward(adapter, BatchRecipe(("open the microwave",), views[:1], 20, 20, 1, None).build())
+        if out.latent_action_states.shape[-1] != core or out.tokens.shape[-1] != core:
+            raise _violate("alignment", f"aligned width {out.latent_action_states.shape[-1]} != core width {core}: "
+                           "forward is overridden and skips self.align, or run_backbone returns another width than "
+                           "text_config().hidden_size")
+        if out.backbone_hidden is not None and out.backbone_hidden.shape[-1] != hidden:
+            raise _violate("alignment", f"backbone_hidden width {out.backbone_hidden.shape[-1]} != {hidden}")
+
+    prop()
+    return {}
+
+
+def check_query_parameters(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    @_settings(examples)
+    @given(layout=st.sampled_from(LAYOUTS + (QueryLayout(num_latent_action=4, num_flow=4),)))
+    def prop(layout: QueryLayout) -> None:
+        _drawn_one()
+        note(repr(layout))
+        adapter = _call("building the adapter", subject.build, layout=None if layout == QueryLayout() else layout)
+        params = dict(adapter.named_parameters())
+        hidden = adapter.backbone_hidden_size()
+        shapes = {"latent_action_queries": (layout.num_latent_action, hidden), "flow_queries": (layout.num_flow, hidden)}
+        for name, shape in shapes.items():
+            if name not in params:
+                raise _violate("query_parameters", f"{name!r} is not in named_parameters(): the two query groups "
+                               "must be separate nn.Parameters under their own names (one shared parameter, or a "
+                               "view of one tensor, is listed once, so the optimiser and freeze spec cannot tell "
+                               "them apart)")
+            if params[name] is not getattr(adapter, name):
+                raise _violate("query_parameters", f"adapter.{name} is not the parameter named {name!r}")
+            if tuple(params[name].shape) != shape:
+                raise _violate("query_parameters", f"{name} has shape {tuple(params[name].shape)}, expected {shape}")
+        la, fl = params["latent_action_queries"], params["flow_queries"]
+        if la.untyped_storage().data_ptr() == fl.untyped_storage().data_ptr():
+            raise _violate("query_parameters", "latent_action_queries and flow_queries share storage (views of one "
+                           "tensor): training one changes the other")
+        for moved, other in ((la, fl), (fl, la)):
+            keep, saved = other.detach().clone(), moved.detach().clone()
+            with torch.no_grad():
+                moved.add_(1.0)
+            try:
+                if not torch.equal(other.detach(), keep):
+                    raise _violate("query_parameters", "changing one query group changes the other: the groups "
+                                   "are not independent parameters")
+            finally:
+                with torch.no_grad():
+                    moved.copy_(saved)
+
+    prop()
+    return {}
