@@ -106,6 +106,22 @@ class PreparedInputs:
 
 
 @dataclass
+class ReferencePrompt:
+    """What the backbone's own transformers processor is called with for a batch (the
+    contract suite calls it, loaded from the checkpoint's files, and compares).
+
+    ``text``: one prompt string per sample, with the processor's own image placeholder once
+    per present view (in ``supported_views`` order) and the query placeholders as text at
+    the end (``TransformersAdapter._query_text()``). ``images``: the images in the layout the
+    processor takes (a flat list, or one list per sample), as (H, W, 3) uint8 numpy arrays.
+    ``kwargs``: further processor arguments (e.g. ``images_kwargs`` pinning the image size)."""
+
+    text: list[str]
+    images: list[Any]
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
 class BackboneOutput:
     """Contextual tokens and query states, all at the core width."""
 
@@ -137,6 +153,9 @@ class BackboneAdapter(nn.Module):
     #: keeps its first ``max_instruction_tokens`` tokens, ``"error"`` raises a BatchError
     #: naming the limit (the contract checks the declared behaviour)
     instruction_overflow: ClassVar[str] = "truncate"
+    #: why no transformers processor can serve as this backbone's reference (None: one can,
+    #: and ``reference_prompt`` says how to call it); the contract records the reason
+    no_reference: ClassVar[str | None] = None
 
     def __init__(self, spec: BackboneSpec, layout: QueryLayout | None = None, core_width: int | None = None):
         super().__init__()
@@ -218,13 +237,23 @@ class BackboneAdapter(nn.Module):
         and ``weights="random"`` paths with it."""
         raise NotImplementedError(f"{cls.__name__}.save_tiny_checkpoint")
 
-    def reference_inputs(self, batch: CanonicalBatch) -> dict[str, torch.Tensor] | None:
-        """What the backbone's own processor (and its own position function, such as Qwen's
-        ``get_rope_index``) gives for the same prompt text and images as ``prepare``: a dict
-        of ``input_ids``, ``attention_mask`` and every model keyword argument it produces
-        (``pixel_values``, ``image_grid_thw``, ``token_type_ids``, ...). ``None``: no
-        reference runs here. The contract compares ``prepare(batch)`` against it."""
+    def reference_prompt(self, batch: CanonicalBatch) -> ReferencePrompt | None:
+        """The same prompt and images as ``prepare(batch)``, in the form the backbone's own
+        transformers processor takes (see :class:`ReferencePrompt`). The contract loads that
+        processor from the checkpoint's files (``reference_processor``), runs it, runs the
+        model's own forward on its output and compares both with what the adapter prepares
+        and what reaches the model. ``None`` (the default): not implemented; an adapter
+        whose backbone has no such processor sets ``no_reference`` to the reason instead."""
         return None
+
+    def reference_processor(self, folder: str) -> Any:
+        """The backbone's own transformers processor, loaded from the checkpoint folder
+        ``folder`` (the default reads the processor class of the folder's ``model_type``
+        from transformers and its tokenizer and image processor from the folder's files).
+        Override to pass constructor arguments; never build it from class defaults."""
+        from wamcore.backbone.hf import load_reference_processor
+
+        return load_reference_processor(folder)
 
     # ------------------------------------------------------------------ shared mechanics
 

@@ -24,6 +24,7 @@ from torch import nn
 from wamcore.adapter import (
     CanonicalBatch,
     PreparedInputs,
+    ReferencePrompt,
     images_for_sample,
     left_pad,
     torch_dtype,
@@ -514,13 +515,10 @@ class QwenFamilyAdapter(TransformersAdapter):
                 f"token positions (another token shares that embedding row); image features would be misplaced"
             )
 
-    def reference_inputs(self, batch: CanonicalBatch) -> dict[str, torch.Tensor]:
-        """The same prompt through transformers' ``Qwen3VLProcessor`` (image-token expansion,
-        pixel patches, grid, left padding) and the model's own ``get_rope_index``."""
-        from transformers.utils import logging as hf_logging
-
-        if not hasattr(self, "_reference"):
-            self._reference = reference_processor(self.image_processor, self.tokenizer)
+    def reference_prompt(self, batch: CanonicalBatch) -> ReferencePrompt:
+        """The same prompt for transformers' ``Qwen3VLProcessor`` (the processor of both
+        Qwen3-VL and Qwen3.5 checkpoints): one image block per present view, the images
+        flat, the pixel budget pinned as in ``prepare``."""
         image_block = "<|vision_start|><|image_pad|><|vision_end|>"
         queries = self._query_text()
         texts, images = [], []
@@ -529,28 +527,8 @@ class QwenFamilyAdapter(TransformersAdapter):
             images += [img for _, img in sample]
             texts.append(f"<|im_start|>user\n{image_block * len(sample)}{batch.instructions[i]}<|im_end|>\n"
                          f"<|im_start|>assistant\n{queries}")
-        side = self.tokenizer.padding_side
-        verbosity = hf_logging.get_verbosity()
-        try:
-            self.tokenizer.padding_side = "left"
-            hf_logging.set_verbosity_error()
-            out = self._reference(text=texts, images=image_arrays(images), padding=True, return_tensors="pt",
-                                  images_kwargs=image_size_kwargs(self.spec.image_size))
-        finally:
-            self.tokenizer.padding_side = side
-            hf_logging.set_verbosity(verbosity)
-        grid = out["image_grid_thw"].long()
-        position_ids, _ = self.backbone.get_rope_index(
-            out["input_ids"], mm_token_type_ids=out["mm_token_type_ids"], image_grid_thw=grid,
-            attention_mask=out["attention_mask"],
-        )
-        return {
-            "input_ids": out["input_ids"],
-            "attention_mask": out["attention_mask"],
-            "pixel_values": out["pixel_values"],
-            "image_grid_thw": grid,
-            "position_ids": position_ids,
-        }
+        return ReferencePrompt(texts, image_arrays(images),
+                               {"images_kwargs": image_size_kwargs(self.spec.image_size)})
 
     # -- structure
 

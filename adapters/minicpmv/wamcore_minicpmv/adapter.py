@@ -24,6 +24,7 @@ from wamcore.adapter import (
     WRIST_VIEW,
     CanonicalBatch,
     PreparedInputs,
+    ReferencePrompt,
     images_for_sample,
     left_pad,
     torch_dtype,
@@ -265,56 +266,45 @@ class MiniCPMVAdapter(TransformersAdapter):
             row += [m["<|im_end|>"], *self._text_ids("\n"), m["<|im_start|>"], *self._text_ids("assistant\n")]
             rows.append(row + queries)
         ids, mask = left_pad(rows, m["pad"])
+        # positions counted from each row's first real token, as generate() numbers a
+        # left-padded row (without them the text tower counts the padding too)
+        position_ids = (mask.cumsum(-1) - 1).clamp(min=0)
         dev = self._device
         pixel_values = processed["pixel_values"].to(device=dev, dtype=self.backbone.vision_tower.dtype)
         return PreparedInputs(
             input_ids=ids.to(dev),
             attention_mask=mask.to(dev),
-            model_kwargs={"pixel_values": pixel_values, "target_sizes": target_sizes.to(dev)},
+            model_kwargs={"pixel_values": pixel_values, "target_sizes": target_sizes.to(dev),
+                          "position_ids": position_ids.to(dev)},
         )
 
-    def reference_inputs(self, batch: CanonicalBatch) -> dict[str, torch.Tensor]:
-        """The same prompt through transformers' ``MiniCPMV4_6Processor`` (image ids and
-        markup, token counts, NaViT packing, left padding)."""
+    def reference_processor(self, folder: str):
+        """transformers' ``MiniCPMV4_6Processor`` from the folder's files; its constructor
+        reads two video settings, given by a stand-in (this reference has no videos)."""
         import types
 
-        from transformers.models.minicpmv4_6 import MiniCPMV4_6Processor
-        from transformers.utils import logging as hf_logging
+        from transformers import AutoImageProcessor
 
-        class ImageTextProcessor(MiniCPMV4_6Processor):
-            # the video-processor class lookup needs torchvision; this reference has no videos
-            def check_argument_for_proper_class(self, attribute_name, arg):
-                if attribute_name == "video_processor":
-                    return None
-                return super().check_argument_for_proper_class(attribute_name, arg)
+        from wamcore.backbone.hf import load_reference_processor
 
-        ip = self.image_processor
-        no_video = types.SimpleNamespace(slice_mode=False, downsample_mode=ip.downsample_mode)
-        verbosity = hf_logging.get_verbosity()
-        hf_logging.set_verbosity_error()
-        try:
-            processor = ImageTextProcessor(image_processor=ip, tokenizer=self.tokenizer, video_processor=no_video)
-            queries = self._query_text()
-            texts, images = [], []
-            for i in range(batch.batch_size):
-                sample = images_for_sample(batch, i, self.supported_views)
-                images += [img.detach().cpu().numpy().copy() for _, img in sample]
-                texts.append(f"<|im_start|>user\n{(processor.image_token + chr(10)) * len(sample)}"
-                             f"{batch.instructions[i]}<|im_end|>\n<|im_start|>assistant\n{queries}")
-            out = processor(
-                text=texts, images=images, return_tensors="pt",
-                images_kwargs=dict(scale_resolution=self.spec.image_size,
-                                   patch_size=self.backbone.config.vision_config.patch_size, slice_mode=False,
-                                   downsample_mode=self.backbone.config.downsample_mode),
-            )
-        finally:
-            hf_logging.set_verbosity(verbosity)
-        return {
-            "input_ids": out["input_ids"],
-            "attention_mask": out["attention_mask"],
-            "pixel_values": out["pixel_values"],
-            "target_sizes": out["target_sizes"].to(torch.int32),
-        }
+        mode = AutoImageProcessor.from_pretrained(folder, backend="pil").downsample_mode
+        return load_reference_processor(folder, video_processor=types.SimpleNamespace(slice_mode=False,
+                                                                                      downsample_mode=mode))
+
+    def reference_prompt(self, batch: CanonicalBatch) -> ReferencePrompt:
+        """The same prompt for ``MiniCPMV4_6Processor``: its image token once per present
+        view (the processor expands it into the image-id markup), the images flat."""
+        image_token = getattr(self.tokenizer, "image_token", None) or _MARKUP_DEFAULTS["image_token"]
+        queries = self._query_text()
+        texts, images = [], []
+        for i in range(batch.batch_size):
+            sample = images_for_sample(batch, i, self.supported_views)
+            images += [img.detach().cpu().numpy().copy() for _, img in sample]
+            texts.append(f"<|im_start|>user\n{(image_token + chr(10)) * len(sample)}"
+                         f"{batch.instructions[i]}<|im_end|>\n<|im_start|>assistant\n{queries}")
+        kwargs = dict(scale_resolution=self.spec.image_size, patch_size=self.backbone.config.vision_config.patch_size,
+                      slice_mode=False, downsample_mode=self.backbone.config.downsample_mode)
+        return ReferencePrompt(texts, images, {"images_kwargs": kwargs})
 
     def embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
         return self.backbone.get_input_embeddings()(input_ids)

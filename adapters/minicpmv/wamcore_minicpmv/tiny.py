@@ -28,6 +28,11 @@ MARKUP_TOKENS = {
 CHAT_TOKENS = ("<|endoftext|>", "<|im_start|>", "<|im_end|>")
 PAD_TOKEN = "<|endoftext|>"
 PATCH_SIZE = 8
+#: the tiny preset's normalisation: not the image processor's class defaults (0.5 / 0.5, the
+#: hub checkpoint's) and different per channel, so the contract can tell a processor read
+#: from the checkpoint from one built with defaults, and RGB from BGR
+IMAGE_MEAN = (0.45, 0.5, 0.55)
+IMAGE_STD = (0.25, 0.3, 0.35)
 
 
 def tiny_tokenizer():
@@ -106,7 +111,8 @@ def tiny_image_processor(image_size: int = 64):
     from transformers.models.minicpmv4_6 import MiniCPMV4_6ImageProcessorPil
 
     return MiniCPMV4_6ImageProcessorPil(
-        patch_size=PATCH_SIZE, scale_resolution=image_size, slice_mode=False, use_image_id=True
+        patch_size=PATCH_SIZE, scale_resolution=image_size, slice_mode=False, use_image_id=True,
+        image_mean=list(IMAGE_MEAN), image_std=list(IMAGE_STD),
     )
 
 

@@ -30,6 +30,7 @@ from wamcore.adapter import (
     WRIST_VIEW,
     CanonicalBatch,
     PreparedInputs,
+    ReferencePrompt,
     images_for_sample,
     left_pad,
     torch_dtype,
@@ -222,26 +223,24 @@ class SmolVLMAdapter(TransformersAdapter):
             },
         )
 
-    def reference_inputs(self, batch: CanonicalBatch) -> dict[str, torch.Tensor]:
-        """The same prompt through transformers' ``SmolVLMProcessor`` (image-token expansion,
-        resizing, padding slots, left padding). Its constructor asks for ``num2words``, which
-        only its video prompts use; for images alone a stand-in is set while it is built."""
+    def reference_processor(self, folder: str):
+        """transformers' ``SmolVLMProcessor`` from the folder's files, with this spec's
+        tokens per image. Its constructor asks for ``num2words``, which only its video
+        prompts use; for images alone a stand-in is set while it is built."""
         from transformers.models.smolvlm import processing_smolvlm
 
-        class ImageTextProcessor(processing_smolvlm.SmolVLMProcessor):
-            # the video-processor class lookup needs torchvision; this reference has no videos
-            def check_argument_for_proper_class(self, attribute_name, arg):
-                if attribute_name == "video_processor":
-                    return None
-                return super().check_argument_for_proper_class(attribute_name, arg)
+        from wamcore.backbone.hf import load_reference_processor
 
         saved = processing_smolvlm.num2words
         processing_smolvlm.num2words = processing_smolvlm.num2words or str
         try:
-            processor = ImageTextProcessor(image_processor=self.image_processor, tokenizer=self.tokenizer,
-                                           video_processor=None, image_seq_len=self._tokens_per_image)
+            return load_reference_processor(folder, image_seq_len=self._tokens_per_image)
         finally:
             processing_smolvlm.num2words = saved
+
+    def reference_prompt(self, batch: CanonicalBatch) -> ReferencePrompt:
+        """The same prompt for ``SmolVLMProcessor``: one ``<image>`` per present view (the
+        processor expands it), the images as one list per sample, no tiling."""
         queries = self._query_text()
         texts, images = [], []
         for i in range(batch.batch_size):
@@ -249,20 +248,8 @@ class SmolVLMAdapter(TransformersAdapter):
             images.append([img.detach().cpu().numpy().copy() for _, img in sample])
             texts.append(f"{IM_START}User:{MARKUP['image_token'] * len(sample)}{batch.instructions[i]}"
                          f"{MARKUP['end_of_utterance_token']}\nAssistant:{queries}")
-        side = self.tokenizer.padding_side
-        try:
-            self.tokenizer.padding_side = "left"
-            out = processor(text=texts, images=images, padding=True, return_tensors="pt",
-                            images_kwargs=dict(do_image_splitting=False,
-                                               max_image_size={"longest_edge": self.spec.image_size}))
-        finally:
-            self.tokenizer.padding_side = side
-        return {
-            "input_ids": out["input_ids"],
-            "attention_mask": out["attention_mask"],
-            "pixel_values": out["pixel_values"],
-            "pixel_attention_mask": out["pixel_attention_mask"].bool(),
-        }
+        kwargs = dict(do_image_splitting=False, max_image_size={"longest_edge": self.spec.image_size})
+        return ReferencePrompt(texts, images, {"images_kwargs": kwargs})
 
     def run_backbone(self, prepared: PreparedInputs, inputs_embeds: torch.Tensor) -> torch.Tensor:
         ids = prepared.input_ids.to(self.device)

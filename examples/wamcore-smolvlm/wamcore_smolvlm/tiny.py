@@ -26,9 +26,11 @@ PATCH_SIZE = 8
 SCALE_FACTOR = 2
 #: the largest square image the tiny vision tower has position embeddings for
 VISION_IMAGE_SIZE = 64
-#: SmolVLM normalises with mean 0.5 / std 0.5 per channel
-IMAGE_MEAN = (0.5, 0.5, 0.5)
-IMAGE_STD = (0.5, 0.5, 0.5)
+#: the hub checkpoint normalises with 0.5 / 0.5, the class defaults; the tiny preset uses
+#: other values, different per channel, so the contract can tell a processor read from the
+#: checkpoint from one built with defaults (and RGB from BGR)
+IMAGE_MEAN = (0.45, 0.5, 0.55)
+IMAGE_STD = (0.25, 0.3, 0.35)
 
 
 def tiny_tokenizer():

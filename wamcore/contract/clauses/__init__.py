@@ -14,7 +14,7 @@ module                    clauses
 ``gradients``             4 determinism_gradients, 9 training_smoke, 18 freeze_groups
 ``dtype``                 14 dtype, 15 truncation
 ``persistence``           6 save_reload, 16 pretrained
-``reference``             17 reference_inputs
+``reference``             17 reference_inputs, 20 model_inputs
 ``hidden_state``          19 no_hidden_state
 ========================  ===========================================================
 """
@@ -39,7 +39,7 @@ from wamcore.contract.clauses.gradients import check_determinism_and_gradients, 
 from wamcore.contract.clauses.hidden_state import check_no_hidden_state
 from wamcore.contract.clauses.instruction import check_instruction, check_vocabulary_safety
 from wamcore.contract.clauses.persistence import check_pretrained, check_save_reload
-from wamcore.contract.clauses.reference import check_reference_inputs
+from wamcore.contract.clauses.reference import check_model_inputs, check_reference_inputs
 from wamcore.contract.clauses.shapes import check_alignment, check_query_influence, check_query_parameters, check_shapes
 from wamcore.contract.clauses.views import check_view_masks
 
@@ -62,9 +62,11 @@ CLAUSES.update({
         Clause(14, "dtype", "the spec's dtype is honoured", check_dtype),
         Clause(15, "truncation", "num_language_layers truncates the model", check_truncation),
         Clause(16, "pretrained", "the from_pretrained and weights='random' paths", check_pretrained),
-        Clause(17, "reference_inputs", "prepared inputs match the backbone's own processor", check_reference_inputs),
+        Clause(17, "reference_inputs", "prepared inputs match the checkpoint's own processor", check_reference_inputs),
         Clause(18, "freeze_groups", "every parameter in exactly one freeze group", check_freeze_groups),
         Clause(19, "no_hidden_state", "no hidden state, global random state untouched", check_no_hidden_state),
+        Clause(20, "model_inputs", "what reaches the model matches the model's own input construction",
+               check_model_inputs),
     ]
 })
 
@@ -73,7 +75,7 @@ DEFAULT_EXAMPLES = {"shapes": 8, "query_influence": 4, "batch_independence": 6, 
                     "vocabulary_safety": 1, "save_reload": 1, "alignment": 4, "bad_input": 1, "training_smoke": 1,
                     "view_masks": 4, "instruction": 3, "caller_batch": 4, "query_parameters": 3, "dtype": 2,
                     "truncation": 1, "pretrained": 1, "reference_inputs": 4, "freeze_groups": 1,
-                    "no_hidden_state": 2}
+                    "no_hidden_state": 2, "model_inputs": 3}
 
 
 def _find_violation(exc: BaseException, depth: int = 0) -> ContractViolation | None:

@@ -3,6 +3,8 @@ wrappers that report an adapter's error under the running clause, and the compar
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -36,6 +38,7 @@ class ContractSubject:
     adapter_cls: type[BackboneAdapter]
     seed: int = 0
     _cache: dict[tuple, BackboneAdapter] = field(default_factory=dict)
+    _extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -53,6 +56,20 @@ class ContractSubject:
                 return adapter
             self._cache[key] = adapter
         return self._cache[key]
+
+    #: width and seed offset of the tiny checkpoint the reference clauses load
+    CHECKPOINT_HIDDEN = 32
+    CHECKPOINT_SEED_OFFSET = 3
+
+    def checkpoint(self) -> str:
+        """A folder written once by ``save_tiny_checkpoint`` (removed when the process ends)."""
+        if "checkpoint" not in self._extra:
+            tmp = tempfile.TemporaryDirectory(prefix=f"wamcore-contract-{self.name}-")
+            folder = os.path.join(tmp.name, "tiny-checkpoint")
+            self.adapter_cls.save_tiny_checkpoint(folder, hidden_size=self.CHECKPOINT_HIDDEN,
+                                                  seed=self.seed + self.CHECKPOINT_SEED_OFFSET)
+            self._extra["checkpoint"] = (tmp, folder)
+        return self._extra["checkpoint"][1]
 
 
 def _settings(max_examples: int) -> settings:

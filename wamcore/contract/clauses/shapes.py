@@ -116,7 +116,7 @@ def check_query_influence(subject: ContractSubject, examples: int) -> dict[str, 
                            "placeholder positions, query_embeddings() is overridden, or inputs_embeds is ignored "
                            "(the model re-embeds input_ids)")
         # the image must matter
-        other_images = {v: 255 - x for v, x in batch.images.items()}
+        other_images = {v: x ^ 128 for v, x in batch.images.items()}  # every pixel moves by 128
         img_out = _forward(adapter, CanonicalBatch(batch.instructions, other_images, batch.view_mask))
         d_img = float((img_out.latent_action_states.float() - base.latent_action_states.float()).abs().mean())
         if d_img <= 1e-4 * scale:
