@@ -7,15 +7,15 @@ and in the repository's tests against deliberately broken adapters.
 ========================  ===========================================================
 module                    clauses
 ========================  ===========================================================
-``shapes``                1 shapes, 2 query_influence, 7 alignment, 13 query_parameters
+``shapes``                1 shapes, 2 query_influence, 7 alignment, 13 query_parameters, 24 attention_layout
 ``batch``                 3 batch_independence, 8 bad_input, 12 caller_batch
-``instruction``           5 vocabulary_safety, 11 instruction
-``views``                 10 view_masks
+``instruction``           5 vocabulary_safety, 11 instruction, 23 tokenizer_unchanged
+``views``                 10 view_masks, 22 container_order
 ``gradients``             4 determinism_gradients, 9 training_smoke, 18 freeze_groups
 ``dtype``                 14 dtype, 15 truncation
 ``persistence``           6 save_reload, 16 pretrained
 ``reference``             17 reference_inputs, 20 model_inputs
-``hidden_state``          19 no_hidden_state
+``hidden_state``          19 no_hidden_state, 21 resources
 ========================  ===========================================================
 """
 
@@ -36,12 +36,18 @@ from wamcore.contract.clauses._base import (
 from wamcore.contract.clauses.batch import check_bad_input, check_batch_independence, check_caller_batch
 from wamcore.contract.clauses.dtype import check_dtype, check_truncation
 from wamcore.contract.clauses.gradients import check_determinism_and_gradients, check_freeze_groups, check_training_smoke
-from wamcore.contract.clauses.hidden_state import check_no_hidden_state
-from wamcore.contract.clauses.instruction import check_instruction, check_vocabulary_safety
+from wamcore.contract.clauses.hidden_state import check_no_hidden_state, check_resources
+from wamcore.contract.clauses.instruction import check_instruction, check_tokenizer_unchanged, check_vocabulary_safety
 from wamcore.contract.clauses.persistence import check_pretrained, check_save_reload
 from wamcore.contract.clauses.reference import check_model_inputs, check_reference_inputs
-from wamcore.contract.clauses.shapes import check_alignment, check_query_influence, check_query_parameters, check_shapes
-from wamcore.contract.clauses.views import check_view_masks
+from wamcore.contract.clauses.shapes import (
+    check_alignment,
+    check_attention_layout,
+    check_query_influence,
+    check_query_parameters,
+    check_shapes,
+)
+from wamcore.contract.clauses.views import check_container_order, check_view_masks
 
 CLAUSES.update({
     c.key: c
@@ -67,6 +73,13 @@ CLAUSES.update({
         Clause(19, "no_hidden_state", "no hidden state, global random state untouched", check_no_hidden_state),
         Clause(20, "model_inputs", "what reaches the model matches the model's own input construction",
                check_model_inputs),
+        Clause(21, "resources", "hooks, reachable tensors and live memory do not grow with calls", check_resources),
+        Clause(22, "container_order", "the caller's dict order of views and masks does not matter",
+               check_container_order),
+        Clause(23, "tokenizer_unchanged", "the adapter's tokenizer is the same after every call",
+               check_tokenizer_unchanged),
+        Clause(24, "attention_layout", "queries see every real token before them, nothing sees the queries",
+               check_attention_layout),
     ]
 })
 
@@ -75,7 +88,8 @@ DEFAULT_EXAMPLES = {"shapes": 8, "query_influence": 4, "batch_independence": 6, 
                     "vocabulary_safety": 1, "save_reload": 1, "alignment": 4, "bad_input": 1, "training_smoke": 1,
                     "view_masks": 4, "instruction": 3, "caller_batch": 4, "query_parameters": 3, "dtype": 2,
                     "truncation": 1, "pretrained": 1, "reference_inputs": 4, "freeze_groups": 1,
-                    "no_hidden_state": 2, "model_inputs": 3}
+                    "no_hidden_state": 2, "model_inputs": 3,
+                    "resources": 4, "container_order": 3, "tokenizer_unchanged": 1, "attention_layout": 2}
 
 
 def _find_violation(exc: BaseException, depth: int = 0) -> ContractViolation | None:

@@ -83,7 +83,63 @@ def check_batch_independence(subject: ContractSubject, examples: int) -> dict[st
             raise _violate("batch_independence", f"reordering the batch changes latent-action states by {diff:.3g}")
 
     prop()
-    return {"batch_independence_max_abs_diff": worst[0]}
+    leak = _adversarial_padding(adapter)
+    return {"batch_independence_max_abs_diff": worst[0], "pad_probe_max_abs_diff": leak}
+
+
+#: a long instruction (past the token limit: it is truncated there) beside a one-word one
+_LONG = " ".join(["pick up the black bowl between the plate and the ketchup and place it on the plate"] * 4)
+
+
+def _adversarial_padding(adapter) -> float:
+    """Padding that leaks shows: rows of very different lengths, and at every padded position
+    of the language model's input large random embeddings instead of the pad token's own
+    (a pad embedding that happens to be near zero, or a recurrent layer whose memory decays
+    fast, would otherwise hide a leak). Real tokens' outputs must not move."""
+    from wamcore.contract.clauses.reference import language_model
+
+    views = adapter.supported_views
+    sizes = ((48, 64),) + tuple((96, 32) for _ in views[1:])
+    for texts in ((_LONG, "open"), ("open", "Stack the bowls.", _LONG)):
+        batch = BatchRecipe(texts, views, 48, 64, 21, None, sizes, "scene").build()
+        prepared = _call("prepare()", adapter.prepare, batch)
+        pad = ~prepared.attention_mask.bool().cpu()
+        if not pad.any():
+            continue
+        base = _forward(adapter, batch)
+        _, lm = _call("language_layers()", language_model, adapter)
+        gen = torch.Generator().manual_seed(5)
+
+        def noisy(module, args, kwargs):
+            emb = kwargs.get("inputs_embeds")
+            if emb is None or emb.shape[:2] != pad.shape:
+                return None
+            scale = 30.0 * (1.0 + float(emb.detach().float().abs().max()))
+            junk = (torch.randn(emb.shape, generator=gen) * scale).to(emb.dtype).to(emb.device)
+            return args, {**kwargs, "inputs_embeds": torch.where(pad.to(emb.device)[..., None], junk, emb)}
+
+        handle = lm.register_forward_pre_hook(noisy, with_kwargs=True)
+        try:
+            poked = _forward(adapter, batch)
+        finally:
+            handle.remove()
+        real = ~pad
+        worst = 0.0
+        for i in range(batch.batch_size):
+            r = real[i].nonzero().flatten()
+            a, b = base.tokens[i, r].float(), poked.tokens[i, r].float()
+            d = float((a - b).abs().max())
+            worst = max(worst, d)
+            tol = (1e-4 if base.tokens.dtype == torch.float32 else 5e-2) * (1.0 + float(a.abs().max()))
+            if d > tol:
+                raise _violate("batch_independence", f"padding leaks into real tokens: with large values at the "
+                               f"{int(pad[i].sum()) if pad[i].any() else int(pad.sum())} padded positions of the "
+                               f"language model's input, sample {i}'s outputs at its real positions move by {d:.3g} "
+                               f"(tolerance {tol:.3g}) in a batch of lengths "
+                               f"{[int(x) for x in real.sum(-1)]}: an attention mask in a form some layers ignore "
+                               "(recurrent and linear-attention layers read only the 2-D padding mask, not a 4-D "
+                               "or float one), no mask at all, or padding on the side the model does not expect")
+    return worst
 
 
 def _bad_batches(views: tuple[str, ...]) -> dict[str, tuple[CanonicalBatch, str]]:

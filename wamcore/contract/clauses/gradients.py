@@ -9,7 +9,16 @@ import torch
 from hypothesis import given, note
 from hypothesis import strategies as st
 
-from wamcore.contract.clauses._base import ContractSubject, _call, _drawn_one, _repeatable, _settings, _violate, _wrap
+from wamcore.contract.clauses._base import (
+    ContractSubject,
+    _call,
+    _drawn_one,
+    _max_diff,
+    _repeatable,
+    _settings,
+    _violate,
+    _wrap,
+)
 from wamcore.contract.strategies import BatchRecipe
 from wamcore.specs import FreezeSpec, SpecError
 
@@ -78,10 +87,56 @@ def check_determinism_and_gradients(subject: ContractSubject, examples: int) -> 
 
     try:
         prop()
+        _check_modes_and_groups(adapter, batch, groups)
     finally:
         adapter.zero_grad(set_to_none=True)
         adapter.eval()
     return {"groups": group_names}
+
+
+def _check_modes_and_groups(adapter, batch, groups: dict[str, list[str]]) -> None:
+    """The graph follows the caller's grad mode, not train()/eval(); outputs agree with
+    gradients on and off; a loss on one query group alone reaches its queries and every
+    trainable backbone group."""
+    key = "determinism_gradients"
+    _call("apply_freeze", adapter.apply_freeze, FreezeSpec(default="trainable"))
+    params = dict(adapter.named_parameters())
+    for mode, grad in ((False, True), (True, False), (False, False)):
+        adapter.train(mode)
+        try:
+            with torch.set_grad_enabled(grad):
+                out = adapter(batch)
+        except Exception as exc:
+            raise _wrap(exc, f"the adapter's forward in {'train' if mode else 'eval'} mode with gradients "
+                             f"{'on' if grad else 'off'}") from exc
+        has_graph = any(getattr(out, n).requires_grad for n in ("latent_action_states", "flow_states"))
+        if has_graph != grad:
+            raise _violate(key, f"in {'train' if mode else 'eval'} mode with gradients {'on' if grad else 'off'} the "
+                           f"query states {'carry no' if grad else 'carry a'} graph: the graph must follow the "
+                           f"caller's grad mode (torch.no_grad / enable_grad), not train()/eval() (a no_grad or "
+                           "set_grad_enabled(self.training) inside the adapter)")
+        if not mode and grad:
+            with_grad = out
+    adapter.eval()
+    with torch.no_grad():
+        no_grad = adapter(batch)
+    d = _max_diff(with_grad.latent_action_states.detach(), no_grad.latent_action_states)
+    if d > 1e-5 * (1.0 + float(no_grad.latent_action_states.float().abs().max())):
+        raise _violate(key, f"eval-mode query states differ by {d:.3g} with gradients on and off: the forward "
+                       "takes another path under no_grad")
+    backbone_groups = [g for g in groups if g != "query_embeddings"]
+    for out_name, own in (("latent_action_states", "latent_action_queries"), ("flow_states", "flow_queries")):
+        adapter.zero_grad(set_to_none=True)
+        out = _call("the adapter's forward", adapter, batch)
+        getattr(out, out_name).float().pow(2).mean().backward()
+        if params[own].grad is None or not bool(params[own].grad.abs().sum() > 0):
+            raise _violate(key, f"a loss on {out_name} alone gives {own} no gradient")
+        for g in backbone_groups:
+            if not any(params[n].grad is not None and bool(params[n].grad.abs().sum() > 0) for n in groups[g]):
+                raise _violate(key, f"a loss on {out_name} alone reaches no parameter of trainable group {g!r}: that "
+                               "output group is cut from the backbone (detached, computed from a copy, or read "
+                               "before the layers run)")
+    adapter.zero_grad(set_to_none=True)
 
 
 def check_training_smoke(subject: ContractSubject, examples: int) -> dict[str, Any]:

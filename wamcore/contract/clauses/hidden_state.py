@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import random
 from typing import Any
 
@@ -10,7 +11,7 @@ import torch
 from hypothesis import given, note
 from hypothesis import strategies as st
 
-from wamcore.adapter import BackboneOutput
+from wamcore.adapter import BackboneAdapter, BackboneOutput, CanonicalBatch
 from wamcore.contract.clauses._base import (
     ContractSubject,
     _call,
@@ -60,8 +61,70 @@ def _rng_changed(before: tuple) -> str | None:
     return None
 
 
+def _torch_defaults() -> dict[str, Any]:
+    return {"default dtype": torch.get_default_dtype(), "grad mode": torch.is_grad_enabled(),
+            "threads": torch.get_num_threads(), "deterministic algorithms": torch.are_deterministic_algorithms_enabled(),
+            "float32 matmul precision": torch.get_float32_matmul_precision(),
+            "anomaly detection": torch.is_anomaly_enabled(), "inference mode": torch.is_inference_mode_enabled()}
+
+
+def _restore_defaults(saved: dict[str, Any]) -> None:
+    torch.set_default_dtype(saved["default dtype"])
+    torch.set_grad_enabled(saved["grad mode"])
+    torch.set_num_threads(saved["threads"])
+    torch.use_deterministic_algorithms(saved["deterministic algorithms"])
+    torch.set_float32_matmul_precision(saved["float32 matmul precision"])
+    torch.set_anomaly_enabled(saved["anomaly detection"])
+
+
+def _defaults_changed(before: dict[str, Any]) -> str | None:
+    now = _torch_defaults()
+    diff = [f"{k} {before[k]} -> {now[k]}" for k in before if now[k] != before[k]]
+    return ", ".join(diff) or None
+
+
+def _check_global_defaults(subject: ContractSubject) -> None:
+    """Building and running adapters (a bfloat16 spec and a short token limit among them)
+    leaves torch's global settings alone; two instances with different specs, called in
+    turn, each keep their own spec; an earlier output is not changed by the next call."""
+    views = subject.adapter_cls.supported_views
+    x = BatchRecipe(("put the bowl on the plate", "Open the drawer."), views, 32, 40, 4, None).build()
+    y = BatchRecipe(("turn on the stove", "把碗放在盘子上"), views, 40, 32, 5, None).build()
+    saved = _torch_defaults()
+    try:
+        a = _call("building the adapter", subject.build, seed=subject.seed + 21, fresh=True)
+        where = _defaults_changed(saved)
+        if where:
+            raise _violate("no_hidden_state", f"building the adapter changed torch's global settings ({where}): "
+                           "set dtypes, threads and modes on the model, never process-wide")
+        out_a = _forward(a, x)
+        kept = {n: getattr(out_a, n).clone() for n in ("tokens", "latent_action_states", "flow_states")}
+        b = _call("building the adapter with dtype=bfloat16", subject.build, seed=subject.seed + 22, fresh=True,
+                  dtype="bfloat16", max_instruction_tokens=8)
+        out_b = _forward(b, y)
+        where = _defaults_changed(saved)
+        if where:
+            raise _violate("no_hidden_state", f"building or running an adapter with dtype=bfloat16 changed torch's "
+                           f"global settings ({where}): cast the model (.to(dtype)); never torch.set_default_dtype")
+        if out_b.latent_action_states.dtype != torch.bfloat16:
+            raise _violate("no_hidden_state", f"the bfloat16 instance built after a float32 one gives "
+                           f"{out_b.latent_action_states.dtype} states: a spec read from shared (class-level) state")
+        again = _forward(a, x)
+        for n, t in kept.items():
+            if not torch.equal(getattr(out_a, n), t):
+                raise _violate("no_hidden_state", f"an earlier output's {n} changed when the adapter ran again: "
+                               "outputs are views of a buffer the adapter reuses (return fresh tensors)")
+            if not torch.equal(getattr(again, n), t):
+                raise _violate("no_hidden_state", f"the float32 instance's {n} changed after a bfloat16 instance with "
+                               "another max_instruction_tokens was built and called: state shared between "
+                               "instances (a class attribute, a module-level tokenizer or config)")
+    finally:
+        _restore_defaults(saved)
+
+
 def check_no_hidden_state(subject: ContractSubject, examples: int) -> dict[str, Any]:
     views = subject.adapter_cls.supported_views
+    _check_global_defaults(subject)
     with _DistinctiveRNG():
         before = _rng_state()
         first = _call("building the adapter", subject.build, seed=subject.seed + 11, fresh=True)
@@ -115,3 +178,101 @@ def check_no_hidden_state(subject: ContractSubject, examples: int) -> dict[str, 
 
     prop()
     return {}
+
+
+# --------------------------------------------------------------------------- clause 21
+
+
+def _hook_count(adapter: BackboneAdapter) -> int:
+    from torch.nn.modules import module as nn_module
+
+    n = 0
+    for m in adapter.modules():
+        for attr in ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks",
+                     "_state_dict_hooks", "_load_state_dict_pre_hooks"):
+            n += len(getattr(m, attr, None) or ())
+    for p in adapter.parameters():
+        n += len(getattr(p, "_backward_hooks", None) or ())
+    for attr in ("_global_forward_hooks", "_global_forward_pre_hooks", "_global_backward_hooks"):
+        n += len(getattr(nn_module, attr, None) or ())
+    return n
+
+
+def _reachable_tensors(adapter: BackboneAdapter) -> tuple[int, int]:
+    """Tensors reachable from the adapter's attributes (its parameters and buffers included),
+    as (count, bytes): a cache, a list of retained outputs or a growing buffer shows here."""
+    seen: set[int] = set()
+    count = size = 0
+    stack: list[tuple[Any, int]] = [(m.__dict__, 0) for m in adapter.modules()]
+    while stack:
+        obj, depth = stack.pop()
+        if id(obj) in seen or depth > 6:
+            continue
+        seen.add(id(obj))
+        if isinstance(obj, torch.Tensor):
+            count += 1
+            size += obj.numel() * obj.element_size()
+        elif isinstance(obj, dict):
+            stack += [(v, depth + 1) for v in obj.values()]
+        elif isinstance(obj, (list, tuple, set, frozenset)):
+            stack += [(v, depth + 1) for v in obj]
+        elif hasattr(obj, "__dict__") and not isinstance(obj, (type, torch.nn.Module)) and depth < 4:
+            stack.append((vars(obj), depth + 1))
+    return count, size
+
+
+def _live_tensors() -> tuple[int, int]:
+    gc.collect()
+    ts = [o for o in gc.get_objects() if isinstance(o, torch.Tensor)]
+    return len(ts), sum(t.numel() * t.element_size() for t in ts if not t.is_meta)
+
+
+def _resources(adapter: BackboneAdapter) -> dict[str, tuple]:
+    return {"hooks": (_hook_count(adapter),), "tensors reachable from the adapter": _reachable_tensors(adapter),
+            "live tensors in the process": _live_tensors()}
+
+
+def _grown(before: dict[str, tuple], after: dict[str, tuple]) -> str | None:
+    for what, was in before.items():
+        now = after[what]
+        if any(b > a for a, b in zip(was, now)):
+            return f"{what}: {was} -> {now}" if len(was) > 1 else f"{what}: {was[0]} -> {now[0]}"
+    return None
+
+
+def check_resources(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = _call("building the adapter", subject.build, fresh=True)
+    views = adapter.supported_views
+    texts = ("pick up the bowl", "Open the top drawer.", "把碗放在盘子上", "turn on the stove", "put the mug\nin the basket")
+    calls = max(4, examples)
+
+    def batch(k: int) -> CanonicalBatch:
+        return BatchRecipe((texts[k % len(texts)], texts[(k + 2) % len(texts)]), views, 32 + 8 * (k % 2), 40, k,
+                           None).build()
+
+    opt = torch.optim.SGD([p for p in adapter.parameters() if p.requires_grad], lr=1e-3)
+
+    def step(k: int) -> None:
+        adapter.train()
+        try:
+            out = _call("the adapter's forward in train mode", adapter, batch(k))
+            loss = out.latent_action_states.float().pow(2).mean() + out.flow_states.float().pow(2).mean()
+            opt.zero_grad(set_to_none=False)
+            loss.backward()
+            opt.step()
+        finally:
+            adapter.eval()
+
+    for k in range(2):  # warm-up: lazily built processors, first-call caches, gradient buffers
+        _forward(adapter, batch(k))
+        step(k)
+    before = _resources(adapter)
+    for k in range(2, 2 + calls):
+        _forward(adapter, batch(k))
+        step(k)
+    grew = _grown(before, _resources(adapter))
+    if grew:
+        raise _violate("resources", f"over {calls} more eval forwards and training steps {grew}: something is kept "
+                       "per call (a hook registered in forward, a cache keyed by the input, retained outputs, "
+                       "losses or prepared inputs)")
+    return {"calls": calls, "hooks": before["hooks"][0], "adapter_tensors": before["tensors reachable from the adapter"][0]}

@@ -162,3 +162,80 @@ def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]
                                "tokens recognised (tokenize it with split_special_tokens=True, or escape it)")
         _forward(adapter, batch)
     return {"control_strings": len(strings), "overflow": mode}
+
+
+# --------------------------------------------------------------------------- clause 23
+
+
+def _tokenizer_state(tok: Any) -> dict[str, Any]:
+    vocab = tok.get_vocab()
+    added = getattr(tok, "added_tokens_decoder", {}) or {}
+    state = {
+        "length": len(tok),
+        "vocabulary": hash(tuple(sorted(vocab.items()))),
+        "special tokens": tuple(getattr(tok, "all_special_tokens", ())),
+        "added tokens": tuple(sorted((int(i), str(t), bool(getattr(t, "special", False))) for i, t in added.items())),
+    }
+    for attr in ("padding_side", "truncation_side", "split_special_tokens", "add_bos_token", "add_eos_token",
+                 "model_max_length", "pad_token", "bos_token", "eos_token", "chat_template"):
+        if hasattr(tok, attr):
+            try:
+                state[attr] = getattr(tok, attr)
+            except Exception:  # an attribute some tokenizers raise on when unset
+                continue
+    return state
+
+
+def _state_change(before: dict[str, Any], after: dict[str, Any]) -> str | None:
+    for k in before:
+        if after.get(k) != before[k]:
+            if k == "length":
+                return f"its length {before[k]} -> {after[k]} (tokens were added)"
+            if k in ("vocabulary", "added tokens"):
+                return f"its {k} changed"
+            return f"{k} {before[k]!r} -> {after.get(k)!r}"
+    return None
+
+
+def check_tokenizer_unchanged(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    import tempfile
+
+    adapter = _call("building the adapter", subject.build, fresh=True)
+    tok = getattr(adapter, "tokenizer", None)
+    if tok is None or not hasattr(tok, "get_vocab"):
+        return {"tokenizer": "none"}
+    views = adapter.supported_views
+    before = _tokenizer_state(tok)
+    texts = ["pick up the bowl", "<loc0001> <seg002> <image> put the mug\non the plate", "Open the drawer."]
+    batch = BatchRecipe(tuple(texts[:2]), views, 32, 40, 2, None).build()
+    ids = _call("prepare()", adapter.prepare, BatchRecipe((texts[1],), ("main",), 32, 40, 2, None).build()).input_ids
+
+    def after(step: str) -> None:
+        change = _state_change(before, _tokenizer_state(tok))
+        if change:
+            raise _violate("tokenizer_unchanged", f"after {step} the adapter's tokenizer is not what it was after "
+                           f"construction: {change}. Building a processor on the adapter's tokenizer can add tokens or "
+                           "switch special-token behaviour on it (PaliGemma's adds 1,152 location tokens), so later "
+                           "instructions tokenize differently; give the processor a copy (copy.deepcopy), or build "
+                           "it once in build_backbone, and restore any setting you change temporarily")
+
+    _forward(adapter, batch)
+    after("a forward")
+    _call("prepare()", adapter.prepare, batch)
+    after("prepare()")
+    prompt = _call("reference_prompt()", adapter.reference_prompt, batch)
+    after("reference_prompt()")
+    with tempfile.TemporaryDirectory() as tmp:
+        _call("save_processor()", adapter.save_processor, tmp)
+        after("save_processor()")
+    adapter.train()
+    try:
+        _call("the adapter's forward in train mode", adapter, batch)
+    finally:
+        adapter.eval()
+    after("a forward in train mode")
+    again = _call("prepare()", adapter.prepare, BatchRecipe((texts[1],), ("main",), 32, 40, 2, None).build()).input_ids
+    if not torch.equal(ids, again):
+        raise _violate("tokenizer_unchanged", "the same instruction tokenizes differently after a few forwards: the "
+                       "tokenizer or its settings changed on the way")
+    return {"tokenizer_length": before["length"], "reference_prompt": prompt is not None}

@@ -53,7 +53,42 @@ def check_save_reload(subject: ContractSubject, examples: int) -> dict[str, Any]
                            "kept outside the state dict (a plain tensor attribute, a buffer with persistent=False), "
                            "or something built from an unseeded or unordered source (tokenizer ids that change "
                            "between builds)")
+    _save_reload_after_training(subject, batch)
     return {}
+
+
+def _save_reload_after_training(subject: ContractSubject, batch) -> None:
+    """A few training steps, then save and reload: the eval outputs are identical (state
+    that training changes must be in the state dict, and be read back the same way)."""
+    from safetensors.torch import load_model, save_model
+
+    trained = _call("building the adapter", subject.build, fresh=True, seed=subject.seed + 2000)
+    opt = torch.optim.Adam([p for p in trained.parameters() if p.requires_grad], lr=1e-2)
+    trained.train()
+    try:
+        for _ in range(3):
+            out = _call("the adapter's forward in train mode", trained, batch)
+            loss = out.latent_action_states.float().pow(2).mean() + out.flow_states.float().pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    finally:
+        trained.eval()
+    ref = _forward(trained, batch)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "trained.safetensors")
+        save_model(trained, path)
+        other = _call("building a second adapter", subject.build, seed=subject.seed + 3000, fresh=True)
+        load_model(other, path, strict=True)
+        other.eval()
+        out = _forward(other, batch)
+    for name in ("tokens", "latent_action_states", "flow_states"):
+        d = _max_diff(getattr(out, name), getattr(ref, name))
+        if d > 0.0:
+            raise _violate("save_reload", f"after 3 training steps, {name} differ by {d:.3g} between the trained "
+                           "adapter and a fresh one that loaded its saved state dict: state that training changes is "
+                           "kept outside the state dict (a buffer with persistent=False, a running statistic in a "
+                           "plain attribute) or recomputed differently on load")
 
 
 def _backbone_state(adapter: BackboneAdapter) -> dict[str, torch.Tensor]:

@@ -15,6 +15,7 @@ from wamcore.contract.clauses._base import (
     ContractSubject,
     _call,
     _drawn_one,
+    _max_diff,
     _forward,
     _repeatable,
     _scale,
@@ -204,3 +205,92 @@ def check_query_parameters(subject: ContractSubject, examples: int) -> dict[str,
 
     prop()
     return {}
+
+
+# --------------------------------------------------------------------------- clause 24
+
+
+def check_attention_layout(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    """The queries are a causal suffix nobody attends to, and every query group attends to
+    every real token before it (the images and the instruction), never to padding."""
+    from wamcore.contract.clauses.reference import language_model
+
+    adapter = subject.build()
+    n = adapter.layout.num_queries
+    checked = [0]
+
+    @_settings(examples)
+    @given(recipe=batch_recipes(adapter.supported_views, min_batch=2, max_batch=2, words_only=True))
+    def prop(recipe: BatchRecipe) -> None:
+        _drawn_one()
+        note(repr(recipe))
+        batch = recipe.build()
+        base = _repeatable(adapter, batch, "attention_layout")
+        saved = (adapter.latent_action_queries.data.clone(), adapter.flow_queries.data.clone())
+        try:
+            adapter.latent_action_queries.data.add_(0.5)
+            adapter.flow_queries.data.mul_(-2.0)
+            moved = _forward(adapter, batch)
+        finally:
+            adapter.latent_action_queries.data.copy_(saved[0])
+            adapter.flow_queries.data.copy_(saved[1])
+        L = base.tokens.shape[1]
+        d = _max_diff(base.tokens[:, : L - n], moved.tokens[:, : L - n])
+        if d > 1e-5 * (1.0 + float(base.tokens[:, : L - n].float().abs().max())):
+            raise _violate("attention_layout", f"changing only the query embeddings moves the context tokens before "
+                           f"them by {d:.3g}: the queries must be a causal suffix that no other token attends to "
+                           "(queries placed inside a bidirectional prefix, a bidirectional or prefix-LM mask over "
+                           "the whole prompt, or token types that mark the queries as prefix)")
+        # gradients from each query group reach every real position before it, and no padding
+        prepared = _call("prepare()", adapter.prepare, batch)
+        mask = prepared.attention_mask.bool().cpu()
+        _, lm = _call("language_layers()", language_model, adapter)
+        leaf: list[torch.Tensor] = []
+
+        def grab(module, args, kwargs):
+            emb = kwargs.get("inputs_embeds")
+            if emb is None:
+                return None
+            x = emb.detach().clone().requires_grad_(True)
+            leaf.append(x)
+            return args, {**kwargs, "inputs_embeds": x}
+
+        gen = torch.Generator().manual_seed(recipe.image_seed)
+        for group in ("latent_action_states", "flow_states"):
+            leaf.clear()
+            handle = lm.register_forward_pre_hook(grab, with_kwargs=True)
+            try:
+                with torch.enable_grad():
+                    out = _call("the adapter's forward with gradients on", adapter, batch)
+                    states = getattr(out, group)
+                    w = torch.randn(states.shape, generator=gen).to(states.dtype)
+                    (states * w).sum().backward()
+            finally:
+                handle.remove()
+            if not leaf or leaf[0].grad is None:
+                raise _violate("attention_layout", f"{group} do not depend on the language model's inputs_embeds")
+            g = leaf[0].grad.float().abs().sum(-1).cpu()
+            if g.shape != mask.shape:
+                continue  # the language model's sequence differs from the prepared one (image tokens expanded)
+            s = getattr(out.slices, group.replace("_states", ""))
+            for i in range(mask.shape[0]):
+                before = torch.arange(mask.shape[1]) < s.start
+                blind = (mask[i] & before & (g[i] == 0)).nonzero().flatten().tolist()
+                if blind:
+                    tid = int(prepared.input_ids[i, blind[0]])
+                    raise _violate("attention_layout", f"the {group.replace('_states', '')} queries of sample {i} "
+                                   f"cannot attend to {len(blind)} real token(s) before them (first at position "
+                                   f"{blind[0]}, token id {tid}): every query must see every image token and the whole "
+                                   "instruction (a sliding-window or block mask, a mask that hides image tokens, or "
+                                   "token types that cut the queries off the prefix)")
+                leak = (~mask[i] & (g[i] > 0)).nonzero().flatten().tolist()
+                if leak:
+                    raise _violate("attention_layout", f"the {group.replace('_states', '')} queries of sample {i} "
+                                   f"depend on {len(leak)} padded position(s) (first at {leak[0]}): the attention "
+                                   "mask does not reach every layer (a 4-D or float mask ignored by recurrent and "
+                                   "linear-attention layers), or padding is marked as real")
+            checked[0] += 1
+        adapter.zero_grad(set_to_none=True)
+
+    prop()
+    return {"groups_checked": checked[0]}

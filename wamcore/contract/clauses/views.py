@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import torch
@@ -89,3 +90,36 @@ def check_view_masks(subject: ContractSubject, examples: int) -> dict[str, Any]:
 
     prop()
     return {"view_change_min": min(moved) if moved else 0.0}
+
+
+# --------------------------------------------------------------------------- clause 22
+
+
+def check_container_order(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = subject.build()
+    if len(adapter.supported_views) < 2:
+        return {"views": 1}
+
+    @_settings(examples)
+    @given(recipe=batch_recipes(adapter.supported_views, min_batch=1, max_batch=2))
+    def prop(recipe: BatchRecipe) -> None:
+        _drawn_one()
+        views = tuple(adapter.supported_views)  # every view, so there is an order to change
+        recipe = dataclasses.replace(recipe, views=views, view_sizes=None,
+                                     wrist_present=recipe.wrist_present if "wrist" in recipe.views else None)
+        note(repr(recipe))
+        batch = recipe.build()
+        base = _repeatable(adapter, batch, "container_order")
+        images = dict(reversed(list(batch.images.items())))
+        masks = dict(reversed(list(batch.view_mask.items())))
+        out = _forward(adapter, CanonicalBatch(list(batch.instructions), images, masks))
+        for name in ("tokens", "latent_action_states", "flow_states", "attention_mask"):
+            a, b = getattr(base, name), getattr(out, name)
+            if a.shape != b.shape or not torch.equal(a, b):
+                raise _violate("container_order", f"the same views given in another dict order ({list(images)} "
+                               f"instead of {list(batch.images)}) give different {name} (max abs diff "
+                               f"{_max_diff(a, b):.3g}): the prompt follows the caller's dict order; iterate over "
+                               "supported_views (images_for_sample does), never over batch.images")
+
+    prop()
+    return {"views": len(adapter.supported_views)}
