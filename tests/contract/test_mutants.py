@@ -16,6 +16,7 @@ from wamcore.backbone import qwen_family
 from wamcore.contract import ContractSubject, ContractViolation, run_clause
 from wamcore.specs import QuerySlice, QuerySlices
 from wamcore_minicpmv.adapter import MiniCPMVAdapter
+from wamcore_qwen35.adapter import Qwen35Adapter
 from wamcore_qwen3vl.adapter import Qwen3VLAdapter
 from wamcore_smolvlm.adapter import SmolVLMAdapter
 
@@ -417,7 +418,260 @@ class ForgetsGlobalImageToken(SmolVLMAdapter):
         return [m["fake_image_token"], *([m["image_token"]] * self._tokens_per_image), m["fake_image_token"]]
 
 
-MUTANTS = (ForgetsGlobalImageToken, NaNOnSecondForward, BlankForMaskedWrist, StripsControlStrings, AlignmentNeverFrozen, UnseededExtraInit, ReseedsGlobalRNG, NoisyInEval, OverlappingSlices, IgnoresQueries, BatchDependent, IgnoresFreeze, ClobbersVocabulary, UnsavedState,
+# --------------------------------------------------------------------------- the third pass: general classes
+
+
+class FourDimensionalMask(Qwen35Adapter):
+    """Hands the model an explicit 4-D causal-and-padding mask "to make attention explicit";
+    the Gated-DeltaNet layers read only a 2-D padding mask, so padding enters their state."""
+
+    def run_backbone(self, prepared, inputs_embeds):
+        m = prepared.attention_mask.bool()
+        n = m.shape[1]
+        causal = torch.ones(n, n, dtype=torch.bool).tril()
+        four_d = (causal[None] & m[:, None, :])[:, None]
+        return super().run_backbone(PreparedInputs(prepared.input_ids, four_d, prepared.model_kwargs), inputs_embeds)
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        out.attention_mask = self.prepare(batch).attention_mask.bool()
+        return out
+
+
+class FloatMaskAtTheBoundary(Qwen3VLAdapter):
+    """Passes the attention mask as a 4-D additive float mask (0 / -inf)."""
+
+    def run_backbone(self, prepared, inputs_embeds):
+        m = prepared.attention_mask.bool()
+        n = m.shape[1]
+        allowed = torch.ones(n, n, dtype=torch.bool).tril()[None] & m[:, None, :]
+        add = torch.zeros(allowed.shape).masked_fill(~allowed, float("-inf"))[:, None]
+        return super().run_backbone(PreparedInputs(prepared.input_ids, add, prepared.model_kwargs), inputs_embeds)
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        out.attention_mask = self.prepare(batch).attention_mask.bool()
+        return out
+
+
+class ClassDefaultNormalisation(Qwen3VLAdapter):
+    """Builds its image processor from the class defaults (CLIP's mean/std), on every path."""
+
+    def build_backbone(self, spec):
+        from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+        model = super().build_backbone(spec)
+        vc = model.config.vision_config
+        self.image_processor = Qwen2VLImageProcessorPil(
+            patch_size=vc.patch_size, merge_size=vc.spatial_merge_size, temporal_patch_size=vc.temporal_patch_size)
+        return model
+
+
+class ClassDefaultReference(ClassDefaultNormalisation):
+    """... and builds the reference processor the same way, so the two agree."""
+
+    def reference_processor(self, folder):
+        processor = super().reference_processor(folder)
+        processor.image_processor = self.image_processor
+        return processor
+
+
+class DeclaresNoReference(Qwen3VLAdapter):
+    """An adapter written before the suite built the reference: no reference_prompt."""
+
+    def reference_prompt(self, batch):
+        return None
+
+
+class PositionsFromOne(Qwen3VLAdapter):
+    """Counts positions from 1, and its own reference_inputs agrees (the old opt-in check passed)."""
+
+    def prepare(self, batch):
+        p = super().prepare(batch)
+        p.model_kwargs["position_ids"] = p.model_kwargs["position_ids"] + 1
+        return p
+
+    def reference_inputs(self, batch):
+        return None
+
+
+class RetainsOutputs(Qwen3VLAdapter):
+    """Keeps every output "for debugging"."""
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        self.__dict__.setdefault("_history", []).append(out.tokens)
+        return out
+
+
+class HookPerCall(Qwen3VLAdapter):
+    """Registers a forward hook on the language model in every forward and never removes it."""
+
+    def forward(self, batch):
+        self.backbone.language_model.register_forward_hook(lambda module, args, output: None)
+        return super().forward(batch)
+
+
+class FollowsCallerDictOrder(Qwen3VLAdapter):
+    """Builds the prompt in the order of the caller's images dict, not its own view order."""
+
+    def prepare(self, batch):
+        order = tuple(v for v in batch.images if v in self.supported_views)
+        saved = self.supported_views
+        self.supported_views = order
+        try:
+            return super().prepare(batch)
+        finally:
+            self.supported_views = saved
+
+
+class ProcessorAddsTokens(Qwen3VLAdapter):
+    """Builds a processor on its own tokenizer on the first forward; the processor adds its
+    location tokens to that tokenizer (as PaliGemma's does)."""
+
+    def prepare(self, batch):
+        if "_processor" not in self.__dict__:
+            self.__dict__["_processor"] = True
+            self.tokenizer.add_tokens([f"<loc{i:04d}>" for i in range(16)])
+        return super().prepare(batch)
+
+
+class BidirectionalPrompt(Qwen3VLAdapter):
+    """Prefix-LM attention over the whole prompt, queries included (the queries moved into
+    the bidirectional prefix)."""
+
+    def run_backbone(self, prepared, inputs_embeds):
+        m = prepared.attention_mask.bool()
+        full = (m[:, None, :] & m[:, :, None]) | torch.eye(m.shape[1], dtype=torch.bool)[None]
+        return super().run_backbone(PreparedInputs(prepared.input_ids, full[:, None], prepared.model_kwargs),
+                                    inputs_embeds)
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        out.attention_mask = self.prepare(batch).attention_mask.bool()
+        return out
+
+
+class SlidingWindow(Qwen3VLAdapter):
+    """A 32-token sliding-window mask "to save memory": the queries no longer see early tokens."""
+
+    def run_backbone(self, prepared, inputs_embeds):
+        m = prepared.attention_mask.bool()
+        n = m.shape[1]
+        i = torch.arange(n)
+        window = (i[None, :] <= i[:, None]) & (i[:, None] - i[None, :] < 32)
+        return super().run_backbone(PreparedInputs(prepared.input_ids, (window[None] & m[:, None, :])[:, None],
+                                                   prepared.model_kwargs), inputs_embeds)
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        out.attention_mask = self.prepare(batch).attention_mask.bool()
+        return out
+
+
+class NoGraphInEval(Qwen3VLAdapter):
+    """Treats eval() as inference: the forward runs under no_grad whenever the module is in eval mode."""
+
+    def forward(self, batch):
+        if self.training:
+            return super().forward(batch)
+        with torch.no_grad():
+            return super().forward(batch)
+
+
+class LatentActionsFromACopy(Qwen3VLAdapter):
+    """Latent-action states read through a detached copy of the context (only the flow
+    group trains the backbone)."""
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        s = out.slices
+        la = out.tokens[:, s.latent_action.as_slice()]
+        q = self.align(self.query_embeddings()[None].to(la.dtype))[:, : la.shape[1]] if False else None
+        del q
+        tokens = out.tokens.clone()
+        tokens[:, s.latent_action.as_slice()] = la.detach() + 0 * self.latent_action_queries.sum()
+        return BackboneOutput(tokens, out.attention_mask, tokens[:, s.latent_action.as_slice()],
+                              tokens[:, s.flow.as_slice()], s, out.backbone_hidden)
+
+
+class UnsavedRunningScale(Qwen3VLAdapter):
+    """A running scale of the query states, updated in training and kept in a non-persistent buffer."""
+
+    def __init__(self, spec, layout=None, core_width=None):
+        super().__init__(spec, layout, core_width)
+        self.register_buffer("running_scale", torch.ones(()), persistent=False)
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        if self.training:
+            with torch.no_grad():
+                self.running_scale.mul_(0.5).add_(0.5 * out.tokens.detach().abs().mean())
+        t = out.tokens / self.running_scale
+        s = out.slices
+        return BackboneOutput(t, out.attention_mask, t[:, s.latent_action.as_slice()], t[:, s.flow.as_slice()], s,
+                              out.backbone_hidden)
+
+
+class SetsDefaultDtype(Qwen3VLAdapter):
+    """Builds in the spec's dtype by switching torch's default dtype."""
+
+    def build_backbone(self, spec):
+        from wamcore.adapter import torch_dtype
+
+        torch.set_default_dtype(torch.float32 if spec.dtype == "float32" else torch_dtype(spec.dtype)
+                                if torch_dtype(spec.dtype) != torch.bfloat16 else torch.bfloat16)
+        return super().build_backbone(spec)
+
+
+class ReusesOutputBuffer(Qwen3VLAdapter):
+    """Copies every output into one preallocated buffer (an earlier output changes with the next call)."""
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        if torch.is_grad_enabled():
+            return out
+        buf = self.__dict__.setdefault("_buffers", {}).setdefault(tuple(out.tokens.shape), torch.empty_like(out.tokens))
+        buf.copy_(out.tokens)
+        t, s = buf, out.slices
+        return BackboneOutput(t, out.attention_mask, t[:, s.latent_action.as_slice()], t[:, s.flow.as_slice()], s,
+                              out.backbone_hidden)
+
+
+class ResizesViewsToMain(Qwen3VLAdapter):
+    """Resizes every view to the main camera's size before the processor."""
+
+    def prepare(self, batch):
+        from PIL import Image
+
+        h, w = batch.images["main"].shape[1:3]
+        resized = {v: x if v == "main" else torch.stack([
+            torch.from_numpy(np.asarray(Image.fromarray(img.numpy()).resize((w, h))).copy()) for img in x])
+            for v, x in batch.images.items()}
+        return super().prepare(CanonicalBatch(batch.instructions, resized, batch.view_mask))
+
+
+class FirstLineOnly(Qwen3VLAdapter):
+    """Keeps only the first line of an instruction ("the rest is a comment")."""
+
+    def _instruction_ids(self, text):
+        return super()._instruction_ids(text.split("\n")[0])
+
+
+class CropsLargeImages(Qwen3VLAdapter):
+    """Crops every image to its top-left 96x96 pixels ("the tower's position table is 96")."""
+
+    def prepare(self, batch):
+        return super().prepare(CanonicalBatch(batch.instructions, {v: x[:, :96, :96].contiguous() for v, x in
+                                                                   batch.images.items()}, batch.view_mask))
+
+
+MUTANTS = (FourDimensionalMask, FloatMaskAtTheBoundary, ClassDefaultNormalisation, ClassDefaultReference,
+           DeclaresNoReference, PositionsFromOne, RetainsOutputs, HookPerCall, FollowsCallerDictOrder,
+           ProcessorAddsTokens, BidirectionalPrompt, SlidingWindow, NoGraphInEval, LatentActionsFromACopy,
+           UnsavedRunningScale, SetsDefaultDtype, ReusesOutputBuffer, ResizesViewsToMain, FirstLineOnly,
+           CropsLargeImages,
+           ForgetsGlobalImageToken, NaNOnSecondForward, BlankForMaskedWrist, StripsControlStrings, AlignmentNeverFrozen, UnseededExtraInit, ReseedsGlobalRNG, NoisyInEval, OverlappingSlices, IgnoresQueries, BatchDependent, IgnoresFreeze, ClobbersVocabulary, UnsavedState,
            SkipsAlignment, AcceptsGarbage, DetachedOutputs, NoPlaceholders, IgnoresWristMask, DropsWristView,
            ReportsPaddingAsReal, TruncatesInstructionsEarly, IgnoresInstructionLimit, ControlTokensAsMarkup,
            SwapsChannelsInPlace, PunctuatesInPlace, SharesQueryParameter, UnfreezesInTrain, IgnoresDtype,
@@ -454,8 +708,8 @@ CASES = [
     (TruncatesACopy, "truncation", 15, "returns a copy"),
     (DefaultProcessorWhenPretrained, "pretrained", 16, "tiny checkpoint loaded through backbone.model"),
     (IgnoresRandomWeights, "pretrained", 16, "weights='random' loaded the checkpoint's weights"),
-    (SquashesImages, "reference_inputs", 17, "backbone's own processor gives"),
-    (DropsPositionIds, "reference_inputs", 17, "'position_ids', which the adapter's prepared inputs lack"),
+    (SquashesImages, "reference_inputs", 17, "input_ids has shape"),
+    (DropsPositionIds, "model_inputs", 20, "position ids of sample"),
     (WrongMiniCPMTargetSizes, "reference_inputs", 17, "target_sizes differs"),
     (ForgetsFinalNorm, "freeze_groups", 18, "belongs to no freeze group"),
     (LenientFreezeGroups, "freeze_groups", 18, "in no freeze group, e.g. 'backbone.language_model.norm.weight'"),
@@ -473,6 +727,27 @@ CASES = [
     (NoisyInEval, "save_reload", 6, "two forwards of the same batch in eval mode give different"),
     (NoisyInEval, "vocabulary_safety", 5, "two forwards of the same batch in eval mode give different"),
     (SwapsChannelsInPlace, "vocabulary_safety", 5, "the forward modified the caller's batch"),
+    # the third pass, one or more per class of the issue
+    (FloatMaskAtTheBoundary, "model_inputs", 20, "the language model receives attention_mask as"),
+    (ClassDefaultNormalisation, "reference_inputs", 17, "pixel_values differs"),
+    (ClassDefaultReference, "reference_inputs", 17, "preprocessor_config.json says"),
+    (RetainsOutputs, "resources", 21, "tensors reachable from the adapter"),
+    (HookPerCall, "resources", 21, "hooks"),
+    (FollowsCallerDictOrder, "container_order", 22, "another dict order"),
+    (FourDimensionalMask, "batch_independence", 3, "padding leaks into real tokens"),
+    (DeclaresNoReference, "reference_inputs", 17, "reference_prompt() is not implemented"),
+    (PositionsFromOne, "model_inputs", 20, "position ids of sample"),
+    (ProcessorAddsTokens, "tokenizer_unchanged", 23, "tokens were added"),
+    (BidirectionalPrompt, "attention_layout", 24, "causal suffix"),
+    (SlidingWindow, "attention_layout", 24, "cannot attend"),
+    (NoGraphInEval, "determinism_gradients", 4, "grad mode"),
+    (LatentActionsFromACopy, "determinism_gradients", 4, "a loss on latent_action_states alone"),
+    (UnsavedRunningScale, "save_reload", 6, "after 3 training steps"),
+    (SetsDefaultDtype, "no_hidden_state", 19, "global settings"),
+    (ReusesOutputBuffer, "no_hidden_state", 19, "an earlier output"),
+    (ResizesViewsToMain, "reference_inputs", 17, "input_ids"),
+    (FirstLineOnly, "instruction", 11, "differ only in the last word"),
+    (CropsLargeImages, "reference_inputs", 17, "input_ids"),
 ]
 
 

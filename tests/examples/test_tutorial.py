@@ -81,5 +81,5 @@ def test_the_tutorial_builds_an_adapter_that_passes_the_suite(tmp_path):
         target = pkg / file
         target.write_text(apply(target.read_text(), op, shlex.split(args), block))
     for file in ("adapter.py", "tiny.py"):
-        assert "TODO" not in (pkg / file).read_text().split("def reference_inputs")[0], f"{file} still has a TODO"
+        assert "TODO" not in (pkg / file).read_text(), f"{file} still has a TODO"
     _run_suite(pkg.parent)

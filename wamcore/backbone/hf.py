@@ -75,6 +75,25 @@ class TransformersAdapter(BackboneAdapter):
 
     # -- files
 
+    @classmethod
+    def save_tiny_checkpoint(cls, folder: str, hidden_size: int = 32, seed: int = 0) -> str:
+        """The default: the tiny preset's own model (``save_pretrained``, safetensors), its
+        tokenizer (placeholders included) and image processor, written beside ``folder`` and
+        renamed into place. Override it to save the ForConditionalGeneration class a hub
+        checkpoint has (the shipped adapters do)."""
+        import os
+
+        from wamcore.io import atomic_folder
+
+        folder = os.path.abspath(folder)
+        if os.path.exists(folder) and (not os.path.isdir(folder) or os.listdir(folder)):
+            raise FileExistsError(f"checkpoint folder {folder} exists and is not empty")
+        adapter = cls(cls.tiny_spec(hidden_size=hidden_size, seed=seed))
+        with atomic_folder(folder, overwrite=True) as tmp:  # overwrite: only an empty folder gets here
+            adapter.backbone.save_pretrained(tmp, safe_serialization=True)
+            adapter.save_processor(tmp)
+        return folder
+
     def save_processor(self, folder: str) -> None:
         """Tokenizer (with the placeholders) and image-processor files; each file is
         replaced whole (written in a temporary folder, then moved in)."""

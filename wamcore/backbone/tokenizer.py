@@ -10,23 +10,39 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
 from transformers import PreTrainedTokenizerFast
 
 
 def build_byte_tokenizer(
-    special_tokens: Sequence[str], pad_token: str = "<|pad|>", padding_side: str = "left"
+    special_tokens: Sequence[str],
+    pad_token: str = "<|pad|>",
+    padding_side: str = "left",
+    bos_token: str | None = None,
+    eos_token: str | None = None,
+    add_bos_token: bool = False,
 ) -> PreTrainedTokenizerFast:
     """Byte-level tokenizer: ids 0..len(specials)-1 are the special tokens in order, then
-    the 256 byte symbols. ``pad_token`` is added as a special token if not listed."""
-    specials = list(dict.fromkeys([*special_tokens, pad_token]))
+    the 256 byte symbols. ``pad_token`` (and ``bos_token`` / ``eos_token`` where given) are
+    added as special tokens if not listed. ``add_bos_token``: calls with
+    ``add_special_tokens=True`` (a processor's) put ``bos_token`` first, as Llama- and
+    Gemma-style tokenizers do; ``add_special_tokens=False`` never adds it."""
+    if add_bos_token and not bos_token:
+        raise ValueError("add_bos_token=True needs a bos_token")
+    extra = [t for t in (bos_token, eos_token) if t]
+    specials = list(dict.fromkeys([*special_tokens, *extra, pad_token]))
     vocab = {tok: i for i, tok in enumerate(specials)}
     for sym in sorted(pre_tokenizers.ByteLevel.alphabet()):  # the alphabet is a set: sort for stable ids
         vocab.setdefault(sym, len(vocab))
     core = Tokenizer(models.BPE(vocab=vocab, merges=[], fuse_unk=False))
     core.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
     core.decoder = decoders.ByteLevel()
-    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token=pad_token, padding_side=padding_side)
+    if add_bos_token:
+        bos = (bos_token, vocab[bos_token])
+        core.post_processor = processors.TemplateProcessing(single=f"{bos_token} $A", pair=f"{bos_token} $A $B",
+                                                            special_tokens=[bos])
+    named = {k: v for k, v in (("bos_token", bos_token), ("eos_token", eos_token)) if v}
+    tok = PreTrainedTokenizerFast(tokenizer_object=core, pad_token=pad_token, padding_side=padding_side, **named)
     tok.add_special_tokens({"additional_special_tokens": [t for t in specials if t != pad_token]})
     # special tokens must keep the ids given above
     for t in specials:

@@ -62,7 +62,8 @@ _ASCII_WORDS = [w for w in _WORDS if w.isascii() and w.isalpha()]
 @st.composite
 def ascii_instruction_pairs(draw, max_chars: int = 90) -> tuple[str, str]:
     """Two ASCII instructions of at most ``max_chars`` characters (so within any limit of
-    that many tokens) sharing a long prefix and differing only in the last word."""
+    that many tokens) sharing a long prefix and differing only in the last word, which may
+    stand on a line of its own or after a comma or full stop, as written steps do."""
     words: list[str] = []
     while True:
         w = draw(st.sampled_from(_ASCII_WORDS), label="word")
@@ -72,7 +73,10 @@ def ascii_instruction_pairs(draw, max_chars: int = 90) -> tuple[str, str]:
     last = draw(st.lists(st.sampled_from(["bowl", "plate", "drawer", "stove", "basket", "mug"]), min_size=2,
                          max_size=2, unique=True), label="last_words")
     prefix = " ".join(words)
-    return f"{prefix} {last[0]}", f"{prefix} {last[1]}"
+    sep = draw(st.sampled_from(["\n", " ", ", then the ", ". Then the "]), label="separator")
+    if len(prefix) + len(sep) + 6 > max_chars:
+        sep = " "
+    return f"{prefix}{sep}{last[0]}", f"{prefix}{sep}{last[1]}"
 
 
 def non_square_sizes() -> st.SearchStrategy[tuple[int, int]]:
@@ -151,17 +155,23 @@ class BatchRecipe:
 
 @st.composite
 def batch_recipes(draw, supported_views: tuple[str, ...], min_batch: int = 1, max_batch: int = 3,
-                  words_only: bool = False) -> BatchRecipe:
+                  words_only: bool = False, views_differ: bool = False) -> BatchRecipe:
+    """``views_differ``: every supported view, each of its own size and aspect ratio."""
     b = draw(st.integers(min_batch, max_batch), label="batch_size")
     text = instructions(max_words=8, words_only=True) if words_only else instructions()
     texts = tuple(draw(st.lists(text, min_size=b, max_size=b), label="instructions"))
     optional = [v for v in supported_views if v != MAIN_VIEW]
-    extra = draw(st.lists(st.sampled_from(optional), unique=True, max_size=len(optional)), label="extra_views") if optional else []
+    if views_differ:
+        extra = list(optional)
+    else:
+        extra = draw(st.lists(st.sampled_from(optional), unique=True, max_size=len(optional)),
+                     label="extra_views") if optional else []
     views = (MAIN_VIEW, *extra)
     h, w = draw(image_sizes(), label="size")
     sizes = None
-    if len(views) > 1 and draw(st.booleans(), label="views_differ"):  # a wrist camera of its own size
-        sizes = ((h, w), *(draw(image_sizes(), label=f"size_{v}") for v in views[1:]))
+    if len(views) > 1 and (views_differ or draw(st.booleans(), label="views_differ")):  # a wrist camera's own size
+        other = image_sizes().filter(lambda hw: hw[0] * w != hw[1] * h)  # another aspect ratio
+        sizes = ((h, w), *(draw(other, label=f"size_{v}") for v in views[1:]))
     seed = draw(st.integers(0, 2**16), label="image_seed")
     kind = draw(st.sampled_from(IMAGE_KINDS), label="image_kind")
     present = None

@@ -9,10 +9,22 @@ PAD_TOKEN = "<|pad|>"
 
 def tiny_tokenizer():
     """Byte-level BPE without merges: ids 0.. are ``SPECIAL_TOKENS``, then the 256 byte
-    symbols (sorted, so ids are the same in every process). Any text tokenizes."""
+    symbols (sorted, so ids are the same in every process). Any text tokenizes.
+
+    ``build_byte_tokenizer(special_tokens, pad_token="<|pad|>", padding_side="left",
+    bos_token=None, eos_token=None, add_bos_token=False)``: give ``bos_token`` /
+    ``eos_token`` where the model has them, and ``add_bos_token=True`` where the hub
+    tokenizer puts BOS first (Llama, Gemma), so the processor's ids carry it as the real
+    ones do."""
     from wamcore.backbone.tokenizer import build_byte_tokenizer
 
     return build_byte_tokenizer(SPECIAL_TOKENS, pad_token=PAD_TOKEN)
+
+
+#: the tiny image processor's normalisation: NOT the class defaults, and different per
+#: channel, so a processor built from defaults (or fed BGR) cannot match the checkpoint
+IMAGE_MEAN = (0.45, 0.5, 0.55)
+IMAGE_STD = (0.25, 0.3, 0.35)
 
 
 def tiny_config(hidden_size: int = 32):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import random
 from typing import Any
@@ -88,7 +89,8 @@ def _check_global_defaults(subject: ContractSubject) -> None:
     leaves torch's global settings alone; two instances with different specs, called in
     turn, each keep their own spec; an earlier output is not changed by the next call."""
     views = subject.adapter_cls.supported_views
-    x = BatchRecipe(("put the bowl on the plate", "Open the drawer."), views, 32, 40, 4, None).build()
+    x_recipe = BatchRecipe(("put the bowl on the plate", "Open the drawer."), views, 32, 40, 4, None)
+    x = x_recipe.build()
     y = BatchRecipe(("turn on the stove", "把碗放在盘子上"), views, 40, 32, 5, None).build()
     saved = _torch_defaults()
     try:
@@ -99,6 +101,11 @@ def _check_global_defaults(subject: ContractSubject) -> None:
                            "set dtypes, threads and modes on the model, never process-wide")
         out_a = _forward(a, x)
         kept = {n: getattr(out_a, n).clone() for n in ("tokens", "latent_action_states", "flow_states")}
+        _forward(a, dataclasses.replace(x_recipe, image_seed=6).build())  # same shapes, other pixels
+        for n, t in kept.items():
+            if not torch.equal(getattr(out_a, n), t):
+                raise _violate("no_hidden_state", f"an earlier output's {n} changed when the adapter ran on the next "
+                               "batch: outputs are views of a buffer the adapter reuses (return fresh tensors)")
         b = _call("building the adapter with dtype=bfloat16", subject.build, seed=subject.seed + 22, fresh=True,
                   dtype="bfloat16", max_instruction_tokens=8)
         out_b = _forward(b, y)
@@ -111,9 +118,6 @@ def _check_global_defaults(subject: ContractSubject) -> None:
                            f"{out_b.latent_action_states.dtype} states: a spec read from shared (class-level) state")
         again = _forward(a, x)
         for n, t in kept.items():
-            if not torch.equal(getattr(out_a, n), t):
-                raise _violate("no_hidden_state", f"an earlier output's {n} changed when the adapter ran again: "
-                               "outputs are views of a buffer the adapter reuses (return fresh tensors)")
             if not torch.equal(getattr(again, n), t):
                 raise _violate("no_hidden_state", f"the float32 instance's {n} changed after a bfloat16 instance with "
                                "another max_instruction_tokens was built and called: state shared between "

@@ -106,9 +106,11 @@ def check_pretrained(subject: ContractSubject, examples: int) -> dict[str, Any]:
         try:
             cls.save_tiny_checkpoint(folder, hidden_size=32, seed=seed)
         except NotImplementedError as exc:
-            raise _violate("pretrained", f"{cls.__name__}.save_tiny_checkpoint is not implemented: write the tiny "
-                           "preset with the model class's own save_pretrained (plus tokenizer and processor files) "
-                           "so the from_pretrained path can be tested") from exc
+            raise _violate("pretrained", f"{cls.__name__}.save_tiny_checkpoint is not implemented (a hook added "
+                           "after the 9-clause suite; TransformersAdapter has a default): write the tiny preset with "
+                           "the model class's own save_pretrained (plus tokenizer and processor files) so the "
+                           "from_pretrained path can be tested (docs/writing-an-adapter.md, section "
+                           "'save_tiny_checkpoint'; CHANGELOG.md)") from exc
         except Exception as exc:
             raise _wrap(exc, "save_tiny_checkpoint") from exc
         files = os.listdir(folder) if os.path.isdir(folder) else []

@@ -172,7 +172,8 @@ def run_processor(rig: ReferenceRig, key: str, batch: CanonicalBatch) -> dict[st
 
 
 def _draw_recipe(views: tuple[str, ...]):
-    return batch_recipes(views, max_batch=2, words_only=True)
+    """Every view, each of its own size and aspect ratio, compared per view."""
+    return batch_recipes(views, max_batch=2, words_only=True, views_differ=True)
 
 
 # --------------------------------------------------------------------------- clause 17
@@ -430,7 +431,12 @@ def check_model_inputs(subject: ContractSubject, examples: int) -> dict[str, Any
                 seen.add("lm:inputs_embeds")
                 continue
             fh, fw = _flat(have, name), _flat(want, name)
-            if sorted(fh) != sorted(fw) or any((fh[k] is None) != (fw[k] is None) for k in fh):
+            def other_form(a: Any, b: Any) -> bool:
+                if (a is None) != (b is None):
+                    return True
+                return a is not None and (a.ndim != b.ndim or torch.is_floating_point(a) != torch.is_floating_point(b))
+
+            if sorted(fh) != sorted(fw) or any(other_form(fh[k], fw[k]) for k in fh):
                 raise _violate(key, f"the language model receives {name} as {_form(have)} where {where} passes "
                                f"{_form(want)}: "
                                + ("a mask in a form some layers ignore (a 4-D or float mask hides the padding from "
