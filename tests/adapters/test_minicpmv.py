@@ -65,7 +65,7 @@ def test_forward_shapes_dtypes_and_slices(adapter):
 def test_prompt_uses_minicpm_markup_and_navit_packing(adapter):
     batch = _batch(["stack the blocks"], wrist_mask=[True])
     p = adapter.prepare(batch)
-    assert set(p.model_kwargs) == {"pixel_values", "target_sizes"}  # no image_grid_thw
+    assert set(p.model_kwargs) == {"pixel_values", "target_sizes", "position_ids"}  # no image_grid_thw
     pv, ts = p.model_kwargs["pixel_values"], p.model_kwargs["target_sizes"]
     # two 64x64 images, patch 8: 8x8 patches each, packed along the last axis
     assert pv.shape == (1, 3, 8, 2 * 8 * 8 * 8) and ts.tolist() == [[8, 8], [8, 8]]
@@ -75,6 +75,16 @@ def test_prompt_uses_minicpm_markup_and_navit_packing(adapter):
     assert "stack the blocks<|im_end|>\n<|im_start|>assistant\n" in text
     assert text.endswith("<|wam_latent_action|>" * 8 + "<|wam_flow|>" * 8)
     assert int((p.input_ids == adapter.backbone.config.image_token_id).sum()) == 8
+
+
+def test_positions_count_from_each_rows_first_real_token(adapter):
+    # as generate() numbers a left-padded row; the text tower alone would count the padding
+    p = adapter.prepare(_batch(["stack the blocks", "open"], wrist_mask=[True, False]))
+    mask, pos = p.attention_mask, p.model_kwargs["position_ids"]
+    assert not mask[1, 0] and mask[0].all()
+    for row in range(2):
+        real = mask[row].bool()
+        assert pos[row][real].tolist() == list(range(int(real.sum())))
 
 
 def test_flow_first_order():

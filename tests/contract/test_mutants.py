@@ -11,8 +11,9 @@ import pytest
 import torch
 from torch import nn
 
-from wamcore.adapter import BackboneOutput, CanonicalBatch, PreparedInputs
+from wamcore.adapter import BackboneAdapter, BackboneOutput, CanonicalBatch, PreparedInputs
 from wamcore.backbone import qwen_family
+from wamcore.backbone.hf import TransformersAdapter
 from wamcore.contract import ContractSubject, ContractViolation, run_clause
 from wamcore.specs import QuerySlice, QuerySlices
 from wamcore_minicpmv.adapter import MiniCPMVAdapter
@@ -587,8 +588,6 @@ class LatentActionsFromACopy(Qwen3VLAdapter):
         out = super().forward(batch)
         s = out.slices
         la = out.tokens[:, s.latent_action.as_slice()]
-        q = self.align(self.query_embeddings()[None].to(la.dtype))[:, : la.shape[1]] if False else None
-        del q
         tokens = out.tokens.clone()
         tokens[:, s.latent_action.as_slice()] = la.detach() + 0 * self.latent_action_queries.sum()
         return BackboneOutput(tokens, out.attention_mask, tokens[:, s.latent_action.as_slice()],
@@ -619,8 +618,7 @@ class SetsDefaultDtype(Qwen3VLAdapter):
     def build_backbone(self, spec):
         from wamcore.adapter import torch_dtype
 
-        torch.set_default_dtype(torch.float32 if spec.dtype == "float32" else torch_dtype(spec.dtype)
-                                if torch_dtype(spec.dtype) != torch.bfloat16 else torch.bfloat16)
+        torch.set_default_dtype(torch_dtype(spec.dtype))
         return super().build_backbone(spec)
 
 
@@ -658,6 +656,12 @@ class FirstLineOnly(Qwen3VLAdapter):
         return super()._instruction_ids(text.split("\n")[0])
 
 
+class NoTinyCheckpoint(Qwen3VLAdapter):
+    """Written for the 9-clause suite, on the bare BackboneAdapter: no save_tiny_checkpoint."""
+
+    save_tiny_checkpoint = classmethod(BackboneAdapter.save_tiny_checkpoint.__func__)
+
+
 class CropsLargeImages(Qwen3VLAdapter):
     """Crops every image to its top-left 96x96 pixels ("the tower's position table is 96")."""
 
@@ -670,7 +674,7 @@ MUTANTS = (FourDimensionalMask, FloatMaskAtTheBoundary, ClassDefaultNormalisatio
            DeclaresNoReference, PositionsFromOne, RetainsOutputs, HookPerCall, FollowsCallerDictOrder,
            ProcessorAddsTokens, BidirectionalPrompt, SlidingWindow, NoGraphInEval, LatentActionsFromACopy,
            UnsavedRunningScale, SetsDefaultDtype, ReusesOutputBuffer, ResizesViewsToMain, FirstLineOnly,
-           CropsLargeImages,
+           CropsLargeImages, NoTinyCheckpoint,
            ForgetsGlobalImageToken, NaNOnSecondForward, BlankForMaskedWrist, StripsControlStrings, AlignmentNeverFrozen, UnseededExtraInit, ReseedsGlobalRNG, NoisyInEval, OverlappingSlices, IgnoresQueries, BatchDependent, IgnoresFreeze, ClobbersVocabulary, UnsavedState,
            SkipsAlignment, AcceptsGarbage, DetachedOutputs, NoPlaceholders, IgnoresWristMask, DropsWristView,
            ReportsPaddingAsReal, TruncatesInstructionsEarly, IgnoresInstructionLimit, ControlTokensAsMarkup,
@@ -748,6 +752,7 @@ CASES = [
     (ResizesViewsToMain, "reference_inputs", 17, "input_ids"),
     (FirstLineOnly, "instruction", 11, "differ only in the last word"),
     (CropsLargeImages, "reference_inputs", 17, "input_ids"),
+    (NoTinyCheckpoint, "pretrained", 16, "section 'save_tiny_checkpoint'"),
 ]
 
 
@@ -779,3 +784,16 @@ def test_the_real_adapter_passes_the_clauses_the_mutants_fail():
     subject = ContractSubject(Qwen3VLAdapter)
     for clause in ("shapes", "batch_independence", "save_reload", "bad_input"):
         run_clause(clause, subject, examples=2)
+
+
+class DefaultTinyCheckpoint(SmolVLMAdapter):
+    """SmolVLM on the inherited save_tiny_checkpoint (the upgrade path for a 9-clause adapter)."""
+
+    name = "smolvlm-DefaultTinyCheckpoint"
+    save_tiny_checkpoint = classmethod(TransformersAdapter.save_tiny_checkpoint.__func__)
+
+
+def test_the_default_tiny_checkpoint_passes_the_clauses_that_load_it():
+    subject = ContractSubject(DefaultTinyCheckpoint)
+    for clause in ("pretrained", "reference_inputs"):
+        run_clause(clause, subject, examples=1)

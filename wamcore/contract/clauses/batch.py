@@ -3,6 +3,7 @@ caller's batch left unchanged."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -98,8 +99,25 @@ def _adversarial_padding(adapter) -> float:
     fast, would otherwise hide a leak). Real tokens' outputs must not move."""
     from wamcore.contract.clauses.reference import language_model
 
+    # recurrent and linear-attention layers (Mamba, Gated DeltaNet: the ``A_log`` convention)
+    # get long memory for the probe, so a leak into their state reaches the real tokens
+    slow = [m.A_log for m in adapter.backbone.modules() if isinstance(getattr(m, "A_log", None), torch.Tensor)]
+    saved = [a.detach().clone() for a in slow]
+    try:
+        with torch.no_grad():
+            for a in slow:
+                a.fill_(math.log(1e-4))
+        return _probe_padding(adapter)
+    finally:
+        with torch.no_grad():
+            for a, v in zip(slow, saved):
+                a.copy_(v)
+
+
+def _probe_padding(adapter) -> float:
     views = adapter.supported_views
     sizes = ((48, 64),) + tuple((96, 32) for _ in views[1:])
+    worst = 0.0
     for texts in ((_LONG, "open"), ("open", "Stack the bowls.", _LONG)):
         batch = BatchRecipe(texts, views, 48, 64, 21, None, sizes, "scene").build()
         prepared = _call("prepare()", adapter.prepare, batch)
@@ -124,7 +142,6 @@ def _adversarial_padding(adapter) -> float:
         finally:
             handle.remove()
         real = ~pad
-        worst = 0.0
         for i in range(batch.batch_size):
             r = real[i].nonzero().flatten()
             a, b = base.tokens[i, r].float(), poked.tokens[i, r].float()
