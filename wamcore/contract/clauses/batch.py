@@ -97,8 +97,6 @@ def _adversarial_padding(adapter) -> float:
     of the language model's input large random embeddings instead of the pad token's own
     (a pad embedding that happens to be near zero, or a recurrent layer whose memory decays
     fast, would otherwise hide a leak). Real tokens' outputs must not move."""
-    from wamcore.contract.clauses.reference import language_model
-
     # recurrent and linear-attention layers (Mamba, Gated DeltaNet: the ``A_log`` convention)
     # get long memory for the probe, so a leak into their state reaches the real tokens
     slow = [m.A_log for m in adapter.backbone.modules() if isinstance(getattr(m, "A_log", None), torch.Tensor)]
@@ -115,6 +113,8 @@ def _adversarial_padding(adapter) -> float:
 
 
 def _probe_padding(adapter) -> float:
+    from wamcore.contract.clauses.reference import language_model
+
     views = adapter.supported_views
     sizes = ((48, 64),) + tuple((96, 32) for _ in views[1:])
     worst = 0.0
