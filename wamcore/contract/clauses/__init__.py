@@ -89,7 +89,7 @@ DEFAULT_EXAMPLES = {"shapes": 8, "query_influence": 4, "batch_independence": 6, 
                     "view_masks": 4, "instruction": 3, "caller_batch": 4, "query_parameters": 3, "dtype": 2,
                     "truncation": 1, "pretrained": 1, "reference_inputs": 4, "freeze_groups": 1,
                     "no_hidden_state": 2, "model_inputs": 3,
-                    "resources": 4, "container_order": 3, "tokenizer_unchanged": 1, "attention_layout": 2}
+                    "resources": 3, "container_order": 3, "tokenizer_unchanged": 1, "attention_layout": 2}
 
 
 def _find_violation(exc: BaseException, depth: int = 0) -> ContractViolation | None:

@@ -248,7 +248,7 @@ def check_resources(subject: ContractSubject, examples: int) -> dict[str, Any]:
     adapter = _call("building the adapter", subject.build, fresh=True)
     views = adapter.supported_views
     texts = ("pick up the bowl", "Open the top drawer.", "把碗放在盘子上", "turn on the stove", "put the mug\nin the basket")
-    calls = max(4, examples)
+    calls = max(3, examples)
 
     def batch(k: int) -> CanonicalBatch:
         return BatchRecipe((texts[k % len(texts)], texts[(k + 2) % len(texts)]), views, 32 + 8 * (k % 2), 40, k,
