@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import random
+import warnings
 from typing import Any
 
 import numpy as np
@@ -227,7 +228,9 @@ def _reachable_tensors(adapter: BackboneAdapter) -> tuple[int, int]:
 
 def _live_tensors() -> tuple[int, int]:
     gc.collect()
-    ts = [o for o in gc.get_objects() if isinstance(o, torch.Tensor)]
+    with warnings.catch_warnings():  # isinstance on some objects (torch.distributed.reduce_op) warns
+        warnings.simplefilter("ignore")
+        ts = [o for o in gc.get_objects() if isinstance(o, torch.Tensor)]
     return len(ts), sum(t.numel() * t.element_size() for t in ts if not t.is_meta)
 
 
