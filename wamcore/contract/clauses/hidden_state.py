@@ -1,0 +1,285 @@
+"""Clause 19: no hidden state, global random state untouched."""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import random
+import warnings
+from typing import Any
+
+import numpy as np
+import torch
+from hypothesis import given, note
+from hypothesis import strategies as st
+
+from wamcore.adapter import BackboneAdapter, BackboneOutput, CanonicalBatch
+from wamcore.contract.clauses._base import (
+    ContractSubject,
+    _call,
+    _drawn_one,
+    _forward,
+    _repeatable,
+    _same_seed_same_adapter,
+    _settings,
+    _violate,
+)
+from wamcore.contract.strategies import BatchRecipe, batch_recipes
+
+
+def _rng_state() -> tuple:
+    return torch.get_rng_state(), random.getstate(), np.random.get_state()
+
+
+class _DistinctiveRNG:
+    """Global generators in a state no plain ``manual_seed(k)`` recreates (so an adapter that
+    reseeds is seen), restored afterwards (the check leaves the caller's state alone)."""
+
+    def __enter__(self):
+        self.saved = _rng_state()
+        torch.manual_seed(0x5EED)
+        torch.rand(7)
+        random.seed(0x5EED)
+        random.random()
+        np.random.seed(0x5EED)
+        np.random.random_sample(7)
+        return self
+
+    def __exit__(self, *exc):
+        torch.set_rng_state(self.saved[0])
+        random.setstate(self.saved[1])
+        np.random.set_state(self.saved[2])
+        return False
+
+
+def _rng_changed(before: tuple) -> str | None:
+    now = _rng_state()
+    if not torch.equal(before[0], now[0]):
+        return "torch's global CPU generator"
+    if before[1] != now[1]:
+        return "Python's random module"
+    if any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(before[2], now[2])):
+        return "numpy's global random state"
+    return None
+
+
+def _torch_defaults() -> dict[str, Any]:
+    return {"default dtype": torch.get_default_dtype(), "grad mode": torch.is_grad_enabled(),
+            "threads": torch.get_num_threads(), "deterministic algorithms": torch.are_deterministic_algorithms_enabled(),
+            "float32 matmul precision": torch.get_float32_matmul_precision(),
+            "anomaly detection": torch.is_anomaly_enabled(), "inference mode": torch.is_inference_mode_enabled()}
+
+
+def _restore_defaults(saved: dict[str, Any]) -> None:
+    torch.set_default_dtype(saved["default dtype"])
+    torch.set_grad_enabled(saved["grad mode"])
+    torch.set_num_threads(saved["threads"])
+    torch.use_deterministic_algorithms(saved["deterministic algorithms"])
+    torch.set_float32_matmul_precision(saved["float32 matmul precision"])
+    torch.set_anomaly_enabled(saved["anomaly detection"])
+
+
+def _defaults_changed(before: dict[str, Any]) -> str | None:
+    now = _torch_defaults()
+    diff = [f"{k} {before[k]} -> {now[k]}" for k in before if now[k] != before[k]]
+    return ", ".join(diff) or None
+
+
+def _check_global_defaults(subject: ContractSubject) -> None:
+    """Building and running adapters (a bfloat16 spec and a short token limit among them)
+    leaves torch's global settings alone; two instances with different specs, called in
+    turn, each keep their own spec; an earlier output is not changed by the next call."""
+    views = subject.adapter_cls.supported_views
+    x_recipe = BatchRecipe(("put the bowl on the plate", "Open the drawer."), views, 32, 40, 4, None)
+    x = x_recipe.build()
+    y = BatchRecipe(("turn on the stove", "把碗放在盘子上"), views, 40, 32, 5, None).build()
+    saved = _torch_defaults()
+    try:
+        a = _call("building the adapter", subject.build, seed=subject.seed + 21, fresh=True)
+        where = _defaults_changed(saved)
+        if where:
+            raise _violate("no_hidden_state", f"building the adapter changed torch's global settings ({where}): "
+                           "set dtypes, threads and modes on the model, never process-wide")
+        out_a = _forward(a, x)
+        kept = {n: getattr(out_a, n).clone() for n in ("tokens", "latent_action_states", "flow_states")}
+        _forward(a, dataclasses.replace(x_recipe, image_seed=6).build())  # same shapes, other pixels
+        for n, t in kept.items():
+            if not torch.equal(getattr(out_a, n), t):
+                raise _violate("no_hidden_state", f"an earlier output's {n} changed when the adapter ran on the next "
+                               "batch: outputs are views of a buffer the adapter reuses (return fresh tensors)")
+        b = _call("building the adapter with dtype=bfloat16", subject.build, seed=subject.seed + 22, fresh=True,
+                  dtype="bfloat16", max_instruction_tokens=8)
+        out_b = _forward(b, y)
+        where = _defaults_changed(saved)
+        if where:
+            raise _violate("no_hidden_state", f"building or running an adapter with dtype=bfloat16 changed torch's "
+                           f"global settings ({where}): cast the model (.to(dtype)); never torch.set_default_dtype")
+        if out_b.latent_action_states.dtype != torch.bfloat16:
+            raise _violate("no_hidden_state", f"the bfloat16 instance built after a float32 one gives "
+                           f"{out_b.latent_action_states.dtype} states: a spec read from shared (class-level) state")
+        again = _forward(a, x)
+        for n, t in kept.items():
+            if not torch.equal(getattr(again, n), t):
+                raise _violate("no_hidden_state", f"the float32 instance's {n} changed after a bfloat16 instance with "
+                               "another max_instruction_tokens was built and called: state shared between "
+                               "instances (a class attribute, a module-level tokenizer or config)")
+    finally:
+        _restore_defaults(saved)
+
+
+def check_no_hidden_state(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    views = subject.adapter_cls.supported_views
+    _check_global_defaults(subject)
+    with _DistinctiveRNG():
+        before = _rng_state()
+        first = _call("building the adapter", subject.build, seed=subject.seed + 11, fresh=True)
+        second = _call("building the adapter", subject.build, seed=subject.seed + 11, fresh=True)
+        other = _call("building the adapter", subject.build, seed=subject.seed + 12, fresh=True)
+        where = _rng_changed(before)
+    _same_seed_same_adapter(first, second, "no_hidden_state")
+    if where:
+        raise _violate("no_hidden_state", f"building the adapter changed {where}: seed with a local generator or "
+                       "torch.random.fork_rng, never the global state")
+
+    def same(a: BackboneOutput, b: BackboneOutput) -> bool:
+        return all(getattr(a, n).shape == getattr(b, n).shape and torch.equal(getattr(a, n), getattr(b, n))
+                   for n in ("tokens", "latent_action_states", "flow_states", "attention_mask"))
+
+    @_settings(examples)
+    @given(recipe=batch_recipes(views, max_batch=2), data=st.data())
+    def prop(recipe: BatchRecipe, data) -> None:
+        _drawn_one()
+        note(repr(recipe))
+        x = recipe.build()
+        other_seed = data.draw(st.integers(0, 2**16).filter(lambda s: s != recipe.image_seed), label="other_seed")
+        y = BatchRecipe(recipe.instructions, recipe.views, recipe.height, recipe.width, other_seed,
+                        recipe.wrist_present).build()
+        with _DistinctiveRNG():
+            rng = _rng_state()
+            x1 = _repeatable(first, x, "no_hidden_state")
+            where = _rng_changed(rng)
+        if where:
+            raise _violate("no_hidden_state", f"a forward changed {where}: preprocessing or the model draws from the "
+                           "global generator (random augmentation in eval, torch.manual_seed inside the adapter)")
+        y_after_x = _forward(first, y)
+        _forward(other, y)
+        y_fresh = _forward(second, y)
+        if not same(y_after_x, y_fresh):
+            raise _violate("no_hidden_state", "a batch's outputs depend on the batches run before it (same "
+                           "instructions, other images give the earlier outputs): a cache keyed by the "
+                           "instructions, the shape or the tensor, or state carried between forwards")
+        if not same(_forward(first, x), x1):
+            raise _violate("no_hidden_state", "running other batches (or another adapter instance) changed a "
+                           "batch's outputs: state shared between forwards or between instances (a class-level "
+                           "cache, a module-level tokenizer or processor that one instance modifies)")
+        # the same tensors, refilled in place, must give the new values' outputs
+        x_again = recipe.build()
+        _forward(first, x_again)
+        for v, t in x_again.images.items():
+            t.copy_(y.images[v])
+        if not same(_forward(first, x_again), y_fresh):
+            raise _violate("no_hidden_state", "refilling the same image tensors with other pixels gives the old "
+                           "outputs: a cache keyed by tensor identity (id(), data_ptr())")
+
+    prop()
+    return {}
+
+
+# --------------------------------------------------------------------------- clause 21
+
+
+def _hook_count(adapter: BackboneAdapter) -> int:
+    from torch.nn.modules import module as nn_module
+
+    n = 0
+    for m in adapter.modules():
+        for attr in ("_forward_hooks", "_forward_pre_hooks", "_backward_hooks", "_backward_pre_hooks",
+                     "_state_dict_hooks", "_load_state_dict_pre_hooks"):
+            n += len(getattr(m, attr, None) or ())
+    for p in adapter.parameters():
+        n += len(getattr(p, "_backward_hooks", None) or ())
+    for attr in ("_global_forward_hooks", "_global_forward_pre_hooks", "_global_backward_hooks"):
+        n += len(getattr(nn_module, attr, None) or ())
+    return n
+
+
+def _reachable_tensors(adapter: BackboneAdapter) -> tuple[int, int]:
+    """Tensors reachable from the adapter's attributes (its parameters and buffers included),
+    as (count, bytes): a cache, a list of retained outputs or a growing buffer shows here."""
+    seen: set[int] = set()
+    count = size = 0
+    stack: list[tuple[Any, int]] = [(m.__dict__, 0) for m in adapter.modules()]
+    while stack:
+        obj, depth = stack.pop()
+        if id(obj) in seen or depth > 6:
+            continue
+        seen.add(id(obj))
+        if isinstance(obj, torch.Tensor):
+            count += 1
+            size += obj.numel() * obj.element_size()
+        elif isinstance(obj, dict):
+            stack += [(v, depth + 1) for v in obj.values()]
+        elif isinstance(obj, (list, tuple, set, frozenset)):
+            stack += [(v, depth + 1) for v in obj]
+        elif hasattr(obj, "__dict__") and not isinstance(obj, (type, torch.nn.Module)) and depth < 4:
+            stack.append((vars(obj), depth + 1))
+    return count, size
+
+
+def _live_tensors() -> tuple[int, int]:
+    gc.collect()
+    with warnings.catch_warnings():  # isinstance on some objects (torch.distributed.reduce_op) warns
+        warnings.simplefilter("ignore")
+        ts = [o for o in gc.get_objects() if isinstance(o, torch.Tensor)]
+    return len(ts), sum(t.numel() * t.element_size() for t in ts if not t.is_meta)
+
+
+def _resources(adapter: BackboneAdapter) -> dict[str, tuple]:
+    return {"hooks": (_hook_count(adapter),), "tensors reachable from the adapter": _reachable_tensors(adapter),
+            "live tensors in the process": _live_tensors()}
+
+
+def _grown(before: dict[str, tuple], after: dict[str, tuple]) -> str | None:
+    for what, was in before.items():
+        now = after[what]
+        if any(b > a for a, b in zip(was, now)):
+            return f"{what}: {was} -> {now}" if len(was) > 1 else f"{what}: {was[0]} -> {now[0]}"
+    return None
+
+
+def check_resources(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    adapter = _call("building the adapter", subject.build, fresh=True)
+    views = adapter.supported_views
+    texts = ("pick up the bowl", "Open the top drawer.", "把碗放在盘子上", "turn on the stove", "put the mug\nin the basket")
+    calls = max(3, examples)
+
+    def batch(k: int) -> CanonicalBatch:
+        return BatchRecipe((texts[k % len(texts)], texts[(k + 2) % len(texts)]), views, 32 + 8 * (k % 2), 40, k,
+                           None).build()
+
+    opt = torch.optim.SGD([p for p in adapter.parameters() if p.requires_grad], lr=1e-3)
+
+    def step(k: int) -> None:
+        adapter.train()
+        try:
+            out = _call("the adapter's forward in train mode", adapter, batch(k))
+            loss = out.latent_action_states.float().pow(2).mean() + out.flow_states.float().pow(2).mean()
+            opt.zero_grad(set_to_none=False)
+            loss.backward()
+            opt.step()
+        finally:
+            adapter.eval()
+
+    for k in range(2):  # warm-up: lazily built processors, first-call caches, gradient buffers
+        _forward(adapter, batch(k))
+        step(k)
+    before = _resources(adapter)
+    for k in range(2, 2 + calls):
+        _forward(adapter, batch(k))
+        step(k)
+    grew = _grown(before, _resources(adapter))
+    if grew:
+        raise _violate("resources", f"over {calls} more eval forwards and training steps {grew}: something is kept "
+                       "per call (a hook registered in forward, a cache keyed by the input, retained outputs, "
+                       "losses or prepared inputs)")
+    return {"calls": calls, "hooks": before["hooks"][0], "adapter_tensors": before["tensors reachable from the adapter"][0]}
