@@ -51,7 +51,7 @@ def main() -> None:
     import torch
 
     from wamcore.train.loop import StepNoise, _LossModule, step_batches, train
-    from wamcore.train.recipe import RecipeSize, run_config
+    from wamcore.learn.recipe import RecipeSize, run_config
     from wamcore.train.stages import Stage1Runner, Stage2Runner
 
     torch.manual_seed(0)

@@ -63,7 +63,7 @@ def main() -> None:
 
     from wamcore.train.config import RunConfig
     from wamcore.train.loop import train
-    from wamcore.train.recipe import RecipeSize, run_config
+    from wamcore.learn.recipe import RecipeSize, run_config
     from wamcore.train.stages import Stage1Runner
 
     out = Path(args.out)

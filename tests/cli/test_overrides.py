@@ -129,7 +129,7 @@ def test_eval_spec_overrides(tmp_path, capsys):
 def test_learn_and_demo_take_run_config_overrides(tmp_path, capsys):
     from wamcore.demo.run import SIZES as DEMO_SIZES
     from wamcore.demo.run import run_config as demo_config
-    from wamcore.train.recipe import SIZES, run_config
+    from wamcore.learn.recipe import SIZES, run_config
 
     run = run_config(tmp_path, SIZES["ci"], overrides=["stage1.steps=6", "stage2.optim.lr_expert=1e-4",
                                                       "policy.expert.layers=4"])

@@ -454,7 +454,7 @@ def test_instruction_overflow_warns_once_or_is_an_error_where_configured(caplog)
 
 
 def test_recipe_config_ablation_differs_only_in_the_flag_and_folder(tmp_path):
-    from wamcore.train.recipe import SIZES, eval_spec, record_spec, run_config
+    from wamcore.learn.recipe import SIZES, eval_spec, record_spec, run_config
 
     a, b = run_config(tmp_path, SIZES["cpu"]), run_config(tmp_path, SIZES["cpu"], ablate_subgoal=True)
     da, db = a.model_dump(mode="json"), b.model_dump(mode="json")
@@ -477,7 +477,7 @@ def test_recipe_trains_both_stages_from_a_recording_and_resumes(recording, tmp_p
     import shutil
 
     from wamcore.train.loop import checkpoints
-    from wamcore.train.recipe import SIZES, run_recipe
+    from wamcore.learn.recipe import SIZES, run_recipe
 
     out = tmp_path / "recipe"
     shutil.copytree(recording[0], out / "dataset")
@@ -582,7 +582,7 @@ def test_open_loop_error_names_a_bad_policy_output(recording):
 
 
 def test_success_vs_steps_counts_each_checkpoint_and_baseline(tmp_path):
-    from wamcore.train.recipe import plot_success_vs_steps
+    from wamcore.learn.recipe import plot_success_vs_steps
 
     def folder(path, outcomes):
         path.mkdir(parents=True)

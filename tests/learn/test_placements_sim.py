@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from wamcore.data.lerobot import LeRobotDataset
-from wamcore.eval.placements import (PlacementSpec, check_heldout, coincidences, describe, distance,
-                                     official_spec, recorded_placements)
+from wamcore.eval.heldout import check_heldout, describe, official_spec
+from wamcore.eval.placements import PlacementSpec, coincidences, distance, recorded_placements
 from wamcore.eval.record import RecordOptions, record_dataset
 from wamcore.eval.runner import run_eval
 from wamcore.eval.spec import EvalSpec, SuiteSpec
@@ -107,6 +107,11 @@ def test_recording_keeps_placements_and_passes_the_heldout_check(wide, tmp_path)
         assert r["kind"] == "wide" and r["seed"] == 1000 and r["placement"] == json.loads(json.dumps(want))
     verdict = check_heldout(out)
     assert verdict["ok"] and verdict["episodes"] == 2 and verdict["min_distance_to_eval_m"] > 0.01
+    # per object (target and container included); at the nearest placement pair every object is
+    # within the largest-over-objects distance, so each object's own nearest is at most that
+    per = verdict["nearest_per_object_m"]
+    assert {"alphabet_soup_1", "basket_1"} <= set(per)
+    assert max(per.values()) <= verdict["min_distance_to_eval_m"] + 1e-5
     official_rec = tmp_path / "official"
     record_dataset(PoseSpy(), _spec(1, placements=None, cameras=True, max_steps=4), official_rec,
                    options=RecordOptions(keep_failures=True), progress=False)

@@ -60,7 +60,7 @@ def run(args) -> int:
     from pydantic import ValidationError
 
     from wamcore.errors import UsageError, WamcoreError
-    from wamcore.train.recipe import STEPS, run_recipe
+    from wamcore.learn.recipe import STEPS, run_recipe
 
     try:
         result = run_recipe(args.out, args.size, backbone=args.backbone, steps=tuple(args.steps or STEPS),
@@ -77,7 +77,7 @@ def run(args) -> int:
 
 def check(args) -> int:
     from wamcore.errors import UsageError, WamcoreError
-    from wamcore.eval.placements import COINCIDE_TOL, EVAL_SUITES, check_heldout
+    from wamcore.eval.heldout import COINCIDE_TOL, EVAL_SUITES, check_heldout
 
     try:
         verdict = check_heldout(args.dataset, tuple(args.suites or EVAL_SUITES),

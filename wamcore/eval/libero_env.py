@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from wamcore.errors import WamcoreError
+from wamcore.eval.placements import sample_init_states
 from wamcore.eval.spec import EvalSpec
 
 
@@ -115,7 +116,6 @@ class LiberoTaskEnv:
         self._renders = 0  # camera renders made through the gate (on demand)
         self.env = OffScreenRenderEnv(**kwargs)
         if spec.placements is not None:  # recording from wide placements instead of the official states
-            from wamcore.eval.placements import sample_init_states
 
             self.init_states = sample_init_states(self.env, spec.placements, task, spec.trials_per_task,
                                                   self.init_states)

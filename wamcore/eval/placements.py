@@ -219,44 +219,7 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
     return np.stack(out)
 
 
-# --------------------------------------------------------------------------- description and check
-
-
-def describe_task(eval_spec_json: str, suite: str, task: int) -> dict[str, Any]:
-    """Per trial of ``suite``/``task`` under the eval spec: the placement's object poses.
-
-    Runs a LIBERO env without cameras (call it in a spawned process: it imports MuJoCo)."""
-    from wamcore.eval.libero_env import LiberoTaskEnv
-    from wamcore.eval.spec import EvalSpec
-
-    spec = EvalSpec.model_validate_json(eval_spec_json).model_copy(update={"render_cameras": False})
-    env = LiberoTaskEnv(spec, suite, task)
-    try:
-        objects = movable_objects(env.env)
-        return {"suite": suite, "task": task, "objects": sorted(objects),
-                "kind": "official" if spec.placements is None else spec.placements.kind,
-                "seed": None if spec.placements is None else spec.placements.seed,
-                "poses": [poses_from_state(s, objects) for s in env.init_states[: spec.trials_per_task]]}
-    finally:
-        env.close()
-
-
-def describe(spec, suite: str, task: int, mujoco_gl: str = "egl") -> dict[str, Any]:
-    """:func:`describe_task` in a fresh spawned process (MuJoCo never enters the caller)."""
-    import multiprocessing as mp
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
-    os.environ.setdefault("MUJOCO_GL", mujoco_gl)
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-        return pool.submit(describe_task, spec.model_dump_json(), suite, task).result()
-
-
-def official_spec(suite: str, task: int):
-    from wamcore.eval.spec import EvalSpec, SuiteSpec, upstream_max_steps
-
-    return EvalSpec(suites=(SuiteSpec(name=suite, tasks=(task,), max_steps=upstream_max_steps(suite)),),
-                    render_cameras=False, hard_reset=False)
+# --------------------------------------------------------------------------- comparison
 
 
 def distance(a: dict[str, Sequence[float]], b: dict[str, Sequence[float]]) -> float:
@@ -297,31 +260,10 @@ def recorded_placements(dataset) -> list[dict[str, Any]]:
     return rows
 
 
-def check_heldout(dataset_root, eval_suites: Sequence[str] = EVAL_SUITES, tol: float = COINCIDE_TOL,
-                  mujoco_gl: str = "egl") -> dict[str, Any]:
-    """Compare every recorded placement of ``dataset_root`` with the official init states of the
-    same task in ``eval_suites``. ``ok`` is true when none coincides."""
-    from wamcore.data.lerobot import LeRobotDataset
-
-    rec = recorded_placements(LeRobotDataset(dataset_root))
-    tasks = sorted({r["task"] for r in rec})
-    refs, nearest = {}, {}
-    for suite in eval_suites:
-        for t in tasks:
-            refs[(suite, t)] = describe(official_spec(suite, t), suite, t, mujoco_gl)["poses"]
-    for r in rec:
-        d = min(distance(r["placement"], p) for (s, t), ps in refs.items() if t == r["task"] for p in ps)
-        nearest[r["key"]] = round(d, 5)
-    hits = coincidences(rec, refs, tol)
-    return {"dataset": str(dataset_root), "episodes": len(rec), "eval_suites": list(eval_suites), "tasks": tasks,
-            "tol_m": tol, "coincidences": hits, "ok": not hits,
-            "min_distance_to_eval_m": min(nearest.values()) if nearest else None,
-            "median_distance_to_eval_m": float(np.median(list(nearest.values()))) if nearest else None}
-
-
 def object_poses(env: Any) -> dict[str, Any]:
     """Privileged extractor for the replay baseline: each movable object's [x, y, z, yaw] now."""
     dom = _domain(env)
     objects = movable_objects(env)
     state = np.concatenate([[0.0], np.asarray(dom.sim.data.qpos, dtype=np.float64)])
     return {"object_poses": poses_from_state(state, objects)}
+

@@ -7,7 +7,7 @@ instruction as the task, at the control rate (20 Hz). Episode keys are ``"suite/
 Each episode's metadata says which placement it started from: ``placement_kind`` (``official``:
 the task's init state ``episode``; ``wide``: a placement of :mod:`wamcore.eval.placements`),
 ``placement_seed`` (-1 for official) and ``placement`` (JSON: each movable object's x, y, z, yaw
-as set in the initial state), so :func:`wamcore.eval.placements.check_heldout` can prove the
+as set in the initial state), so :func:`wamcore.eval.heldout.check_heldout` can prove the
 recording never starts where the evaluation does.
 
 The goal predicate can fire before the gripper has let go, so an episode does not end at its first
@@ -142,7 +142,7 @@ def record_dataset(
         raise RecordError(f"{out} holds a LeRobot dataset without {RECORD_FILE}: not made by 'wamcore record'; "
                           "choose a new --out folder")
 
-    from wamcore.eval.placements import describe
+    from wamcore.eval.heldout import describe
 
     tasks = resolve_tasks(spec)
     placements = {}

@@ -1,0 +1,1 @@
+"""``wamcore learn``: the CPU recipe that orchestrates recording, training and evaluation."""

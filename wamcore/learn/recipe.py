@@ -1,0 +1,313 @@
+"""``wamcore learn``: the CPU recipe, from nothing to a policy evaluated on held-out initial states.
+
+Steps (each resumes: rerunning with the same ``--out`` continues where it stopped):
+
+1. ``record``: scripted-policy demonstrations of the chosen libero_object tasks from *wide*
+   placements (:mod:`wamcore.eval.placements`), never the evaluation's init states;
+2. ``check``: no recorded placement coincides with an official init state of ``libero_object``
+   or ``libero_object_swap`` (``heldout.json``; the recipe stops if one does);
+3. ``stage1`` / ``stage2``: training at the ``cpu`` preset, frames decoded once into a cache;
+4. ``eval``: closed loop with ``wamcore eval``'s harness on the ``learn`` eval spec (both suites,
+   all 50 official init states of each task), checkpoint by checkpoint for success-vs-steps;
+5. ``baseline``: open-loop replay of the demonstrations (nearest placement, and the first one),
+   on the same keys, for ``wamcore compare`` (without cameras: replay reads no image, and
+   rendering changes no simulated outcome);
+6. ``plot``: success against training steps (``success_vs_steps.png`` and ``.json``) from the
+   evaluated checkpoints.
+
+``--ablate-subgoal`` trains the same recipe with ``condition_on_subgoal: false`` into its own
+folder (same seed, data and steps).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, PositiveInt
+
+from wamcore.io import atomic_write_json
+from wamcore.specs import StrictModel
+
+STEPS = ("record", "check", "stage1", "stage2", "eval", "baseline", "plot")
+
+
+class RecipeSize(StrictModel):
+    """What the recipe records, trains and evaluates (the defaults are the CPU recipe)."""
+
+    tasks: tuple[int, ...] = (0,)
+    demos_per_task: PositiveInt = 60
+    placement_seed: int = Field(default=1000, ge=1000)
+    #: objects that only jitter around their official spot (the rest roam the floor area)
+    anchored: tuple[str, ...] = ("basket_1",)
+    image_size: PositiveInt = 64
+    render_size: PositiveInt = 128
+    #: how recorded frames are stored: "image" is lossless (training sees what evaluation feeds)
+    camera_dtype: Literal["video", "image"] = "image"
+    delta: PositiveInt = 8
+    val_episodes: int = 2
+    stage1_steps: PositiveInt = 3000
+    stage1_batch: PositiveInt = 32
+    stage2_steps: PositiveInt = 6000
+    stage2_batch: PositiveInt = 16
+    lr: float = 3e-4
+    warmup_steps: int = 200
+    checkpoint_every: PositiveInt = 1000
+    keep_checkpoints: PositiveInt = 6
+    #: DataLoader workers: from the frame cache a sample costs ~0.2 ms against ~1 s of model per
+    #: step, so on 2 cores a worker process only competes with the model
+    num_workers: int = 0
+    sim_workers: PositiveInt = 2
+    seed: int = 0
+    eval_checkpoints: tuple[int, ...] = ()  # steps to evaluate besides the last (success vs steps)
+    #: init states per task for the checkpoints of ``eval_checkpoints`` (the first ones of the
+    #: official 50; the last checkpoint always gets all of them); None: all
+    curve_trials: PositiveInt | None = 10
+    #: frame rate of the last checkpoint's episode videos (a divisor of 20): only those frames render
+    video_fps: PositiveInt = 5
+    #: overrides of the cpu policy preset (sections merge), e.g. {"expert": {"layers": 6}}
+    policy: dict[str, Any] = Field(default_factory=dict)
+
+
+SIZES = {
+    "cpu": RecipeSize(),
+    # every step at the smallest size (tests, a smoke run)
+    "ci": RecipeSize(demos_per_task=2, stage1_steps=4, stage1_batch=4, stage2_steps=4, stage2_batch=2,
+                     val_episodes=0, checkpoint_every=2, warmup_steps=0, num_workers=0),
+}
+
+
+def record_spec(size: RecipeSize):
+    from wamcore.eval.placements import PlacementSpec
+    from wamcore.eval.spec import EvalSpec, SuiteSpec, upstream_max_steps
+
+    return EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=size.tasks,
+                                      max_steps=upstream_max_steps("libero_object")),),
+                    trials_per_task=size.demos_per_task, render_size=size.render_size,
+                    policy_image_size=size.image_size, hard_reset=False,
+                    placements=PlacementSpec(seed=size.placement_seed, anchored=size.anchored))
+
+
+def eval_spec(size: RecipeSize):
+    from wamcore.eval.spec import EvalSpec, SuiteSpec, learn_spec
+
+    spec = learn_spec(policy_image_size=size.image_size, render_size=size.render_size)
+    if size.tasks == (0,):
+        return spec
+    return EvalSpec.model_validate({**spec.model_dump(mode="json"), "suites": [
+        SuiteSpec(name=s.name, tasks=size.tasks, max_steps=s.max_steps).model_dump() for s in spec.suites]})
+
+
+def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_subgoal: bool = False,
+               overrides: list[str] | None = None):
+    """The recipe's run config; ``overrides`` are ``--set KEY=VALUE`` items of the run config."""
+    from wamcore.policy.presets import cpu_policy_config
+    from wamcore.train.config import with_overrides
+
+    name = f"learn-{backbone}" + ("-no-subgoal" if ablate_subgoal else "")
+    policy = cpu_policy_config(backbone, **{**size.policy, "name": name, "condition_on_subgoal": not ablate_subgoal})
+    train_dir = out / ("train_no_subgoal" if ablate_subgoal else "train")
+    lr = size.lr
+    common = {"log_every": 10, "checkpoint_every": size.checkpoint_every, "keep_checkpoints": size.keep_checkpoints,
+              "seed": size.seed, "device": "cpu"}
+    optim = {"warmup_steps": size.warmup_steps, "schedule": "cosine"}
+    return with_overrides({
+        "policy": policy.model_dump(mode="json"),
+        "data": {"dataset": str(out / "dataset"), "delta": size.delta, "val_episodes": size.val_episodes,
+                 "num_workers": size.num_workers, "frame_cache": str(out / "frame_cache"),
+                 "feature_cache": str(out / "feature_cache")},
+        "stage1": {**common, "steps": size.stage1_steps, "batch_size": size.stage1_batch,
+                   "output_dir": str(out / "train" / "stage1"), "optim": {**optim, "lr_world": 1e-3}},
+        "stage2": {**common, "steps": size.stage2_steps, "batch_size": size.stage2_batch,
+                   "output_dir": str(train_dir / "stage2"),
+                   "optim": {**optim, "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
+                   "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}")},
+    }, overrides)
+
+
+def load_size(ref: str) -> RecipeSize:
+    """A named size (``cpu``, ``ci``) or a JSON/YAML file of :class:`RecipeSize` fields."""
+    if ref in SIZES:
+        return SIZES[ref]
+    from wamcore.policy.config import ConfigError, read_config_file
+
+    if not Path(ref).is_file():
+        raise ValueError(f"--size {ref!r}: expected one of {sorted(SIZES)} or a JSON/YAML file of recipe fields")
+    try:
+        return RecipeSize.model_validate(read_config_file(ref))
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        raise ValueError(f"{ref}: invalid recipe size: {exc}") from exc
+
+
+def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str = "qwen3vl",
+               steps: tuple[str, ...] = STEPS, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
+               progress: bool = True, stage2_stop_at: int | None = None,
+               overrides: list[str] | None = None) -> dict[str, Any]:
+    """Run the named recipe steps in order (each resumes); returns what each step reported.
+
+    ``stage2_stop_at``: end stage 2 at that step (a checkpoint step) with the full run's config
+    and schedule, so the run is the same run's prefix (an ablation compared at a checkpoint);
+    a later call without it goes on to the end. ``overrides``: ``--set KEY=VALUE`` items of the
+    run config (``stage2.optim.lr_expert=1e-4``, ``policy.expert.layers=6``), merged before any
+    step runs; the merged config is what training saves."""
+    from wamcore.eval.record import RecordOptions, record_dataset
+    from wamcore.eval.runner import run_eval
+    from wamcore.scripted import make_scripted_policy
+    from wamcore.train.loop import checkpoints, train
+    from wamcore.train.stages import Stage1Runner, Stage2Runner
+
+    cfg = load_size(size) if isinstance(size, str) else size
+    unknown = [s for s in steps if s not in STEPS]
+    if unknown:
+        raise ValueError(f"steps: unknown {unknown}; choose from {list(STEPS)}")
+    out = Path(out)
+    run = run_config(out, cfg, backbone, ablate_subgoal, overrides)  # a bad --set fails before any work
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "recipe.json", {"size": cfg.model_dump(mode="json"), "backbone": backbone,
+                                            "overrides": list(overrides or [])})
+    tag = "no_subgoal" if ablate_subgoal else "subgoal"
+    report: dict[str, Any] = {}
+    timings_path = out / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+
+    def timed(name: str, fn):
+        t = time.perf_counter()
+        result = fn()
+        timings[name] = round(timings.get(name, 0.0) + time.perf_counter() - t, 1)
+        atomic_write_json(timings_path, timings)
+        report[name] = result
+        return result
+
+    if "record" in steps:
+        timed("record", lambda: {k: v for k, v in record_dataset(
+            make_scripted_policy(), record_spec(cfg), out / "dataset", workers=cfg.sim_workers,
+            options=RecordOptions(camera_dtype=cfg.camera_dtype),
+            progress=progress, mujoco_gl=mujoco_gl).items() if k != "eval"})
+    if "check" in steps:
+        from wamcore.eval.heldout import check_heldout
+
+        verdict = timed("check", lambda: check_heldout(out / "dataset", mujoco_gl=mujoco_gl))
+        atomic_write_json(out / "heldout.json", verdict)
+        if not verdict["ok"]:
+            raise RuntimeError(f"{out / 'heldout.json'}: recorded placements coincide with evaluation init states: "
+                               f"{verdict['coincidences'][:5]}")
+    if "stage1" in steps:
+        timed("stage1", lambda: train(run, Stage1Runner(), progress=progress).last_metrics)
+    if "stage2" in steps:
+        def stage2():
+            stop = None
+            if stage2_stop_at is not None:
+                every, total = run.stage2.checkpoint_every, run.stage2.steps
+                if stage2_stop_at % every or not 0 < stage2_stop_at <= total:
+                    raise ValueError(f"stage2_stop_at={stage2_stop_at}: expected a multiple of checkpoint_every="
+                                     f"{every} in 1..{total}")
+                done = checkpoints(Path(run.stage2.output_dir))
+                stop = max(0, stage2_stop_at - (int(done[-1].name.split("-")[1]) if done else 0))
+            return train(run, Stage2Runner(), progress=progress, stop_after=stop).last_metrics
+
+        timed(f"stage2_{tag}", stage2)
+    spec = eval_spec(cfg)
+    if "eval" in steps:
+        from wamcore.policy.runtime import load_policy
+        from wamcore.train.tracking import log_eval_summary
+
+        def evaluate():
+            found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
+            if not found:
+                raise RuntimeError(f"{run.stage2.output_dir}: no stage-2 checkpoint to evaluate")
+            # the last checkpoint first: it is the result; the curve's points follow
+            wanted = [max(found)] + sorted(set(cfg.eval_checkpoints) & set(found))
+            rows = {}
+            for step in dict.fromkeys(wanted):
+                folder = out / "eval" / tag / f"step-{step:08d}"
+                curve = step != max(found) and cfg.curve_trials is not None
+                use = spec.model_copy(update={"trials_per_task": min(cfg.curve_trials, spec.trials_per_task)}) \
+                    if curve else spec
+                summary = run_eval(load_policy(found[step]), use, folder, workers=cfg.sim_workers,
+                                   video=step == max(found), video_fps=cfg.video_fps, progress=progress,
+                                   mujoco_gl=mujoco_gl,
+                                   policy_info={"policy": str(found[step]), "name": run.policy.name})
+                log_eval_summary(found[step], summary)  # to the stage-2 tracker run, when it has one
+                rows[step] = summary["pooled"]
+            return rows
+
+        timed(f"eval_{tag}", evaluate)
+    if "baseline" in steps:
+        from wamcore.eval.policies import ReplayPolicy
+
+        def baselines():
+            rows = {}
+            for mode in ("nearest", "first"):
+                policy = ReplayPolicy(out / "dataset", mode, horizon=spec.actions_per_chunk)
+                blind = spec.model_copy(update={"render_cameras": False})
+                rows[mode] = run_eval(policy, blind, out / "eval" / f"replay_{mode}", workers=cfg.sim_workers,
+                                      progress=progress, mujoco_gl=mujoco_gl,
+                                      policy_info={"policy": f"replay:{out / 'dataset'}:{mode}",
+                                                   "name": f"replay-{mode}"})["pooled"]
+            return rows
+
+        timed("baseline", baselines)
+    if "plot" in steps:
+        report["plot"] = plot_success_vs_steps(out)
+    return {"out": str(out), "timings_s": timings, **report}
+
+
+def plot_success_vs_steps(out: str | Path) -> dict[str, Any]:
+    """Success rate per suite against the stage-2 step of every evaluated checkpoint (both arms
+    when the ablation was evaluated), with the replay baselines as horizontal lines; writes
+    ``success_vs_steps.json`` and ``.png`` in ``out``."""
+    from wamcore.demo.report import _pyplot
+    from wamcore.eval.results import read_records
+
+    out = Path(out)
+    points: dict[str, list[dict[str, Any]]] = {}
+    for tag in ("subgoal", "no_subgoal"):
+        for folder in sorted((out / "eval" / tag).glob("step-*")):
+            if not (folder / "results.jsonl").is_file():
+                continue
+            rows = read_records(folder)
+            for suite in sorted({r["suite"] for r in rows}):
+                got = [bool(r["success"]) for r in rows if r["suite"] == suite]
+                points.setdefault(f"{tag}/{suite}", []).append(
+                    {"step": int(folder.name.split("-")[1]), "episodes": len(got), "successes": sum(got),
+                     "success_rate": sum(got) / len(got)})
+    baselines = {}
+    for mode in ("nearest", "first"):
+        folder = out / "eval" / f"replay_{mode}"
+        if (folder / "results.jsonl").is_file():
+            rows = read_records(folder)
+            for suite in sorted({r["suite"] for r in rows}):
+                got = [bool(r["success"]) for r in rows if r["suite"] == suite]
+                baselines[f"replay_{mode}/{suite}"] = sum(got) / len(got)
+    if not points:
+        raise RuntimeError(f"{out / 'eval'}: no evaluated checkpoint to plot (run the eval step first)")
+    result = {"points": points, "baselines": baselines}
+    atomic_write_json(out / "success_vs_steps.json", result)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for name, pts in sorted(points.items()):
+        pts = sorted(pts, key=lambda p: p["step"])
+        ax.plot([p["step"] for p in pts], [100 * p["success_rate"] for p in pts], marker="o",
+                linestyle="-" if name.startswith("subgoal") else "--",
+                label=f"{name} (n={pts[-1]['episodes']} at the last step)")
+    for name, rate in sorted(baselines.items()):
+        ax.axhline(100 * rate, linewidth=0.8, linestyle=":", color="grey")
+        # at the left edge whatever the step range (x = 0 is off the axis when the first point is at 1,000)
+        ax.annotate(f"{name} {100 * rate:.0f} %", (0.01, 100 * rate), xycoords=("axes fraction", "data"),
+                    fontsize=7, color="grey", va="bottom")
+    ax.set_xlabel("stage-2 step")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-3, 103)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    from wamcore.io import atomic_path
+
+    with atomic_path(out / "success_vs_steps.png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return {"json": str(out / "success_vs_steps.json"), "png": str(out / "success_vs_steps.png")}
