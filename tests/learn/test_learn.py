@@ -3,6 +3,7 @@ cache, DataLoader workers, the subgoal ablation, honest inputs, the cpu preset a
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 
@@ -334,21 +335,27 @@ def _check_reads_only_its_inputs(lp, seed: int) -> None:
 def _cheating_policy_classes():
     from wamcore.policy.runtime import LearnedPolicy
 
+    # each feeds what it should not read into the network's own inputs, so an untrained policy
+    # (zero-initialised expert output) hides it and only a policy that reads its inputs shows it
+
     class ReadsPrivilegedPose(LearnedPolicy):
-        """Steers towards the target object's pose from simulator state."""
+        """Puts the target object's pose from simulator state into the state vector."""
 
         def predict(self, obs):
-            out = super().predict(obs)
-            for i, p in enumerate(obs.privileged or []):
-                out[i, :, :2] += np.asarray(p["object_poses"]["soup"][:2], np.float32)
-            return out
+            if obs.privileged:
+                obs = dataclasses.replace(obs, state=obs.state.copy())
+                for i, p in enumerate(obs.privileged):
+                    obs.state[i, :4] = np.asarray(p["object_poses"]["soup"][:4], np.float32)
+            return super().predict(obs)
 
     class ReadsSuiteName(LearnedPolicy):
-        """Behaves differently when the harness says the scene is perturbed."""
+        """Tells the backbone which perturbation the harness says it faces."""
 
         def predict(self, obs):
-            out = super().predict(obs)
-            return out * 0.5 if "libero_object_swap" in obs.extra.get("suite", []) else out
+            suites = obs.extra.get("suite")
+            if suites:
+                obs = dataclasses.replace(obs, instructions=[f"{t} ({s})" for t, s in zip(obs.instructions, suites)])
+            return super().predict(obs)
 
     return ReadsPrivilegedPose, ReadsSuiteName
 
@@ -367,6 +374,23 @@ def test_the_honest_inputs_check_rejects_a_cheating_policy(mutant):
     lp = _learned(_cheating_policy_classes()[mutant])
     with pytest.raises(AssertionError, match="privileged state or extra fields changed the actions"):
         _check_reads_only_its_inputs(lp, 3)
+
+
+@pytest.mark.parametrize("mutant", [0, 1], ids=["reads_privileged_pose", "reads_suite_name"])
+def test_an_untrained_policy_hides_the_cheat(mutant):
+    # why the check perturbs the weights: the old test's untrained policy gives the same actions
+    from wamcore.data.normalize import NormStats, Normalizer
+
+    stats = {k: NormStats(mean=np.zeros(d), std=np.ones(d), min=-np.ones(d), max=np.ones(d), q01=-np.ones(d),
+                          q10=-np.ones(d), q50=np.zeros(d), q90=np.ones(d), q99=np.ones(d), count=1)
+             for k, d in (("action", 7), ("observation.state", 8))}
+    blind = _cheating_policy_classes()[mutant](_tiny_policy(), Normalizer("mean_std", stats))
+    obs = ObservationBatch(instructions=["pick up the soup"],
+                           images={v: np.full((1, 32, 32, 3), 90, np.uint8) for v in ("main", "wrist")},
+                           state=np.zeros((1, 8), np.float32), episode_ids=["libero_object/0/0"], steps=np.array([0]))
+    told = dataclasses.replace(obs, privileged=[{"object_poses": {"soup": [0.3, -0.2, 0.9, 1.0]}}],
+                               extra={"suite": ["libero_object_swap"]})
+    np.testing.assert_array_equal(blind.predict(told), blind.predict(obs))
 
 
 def test_the_honest_inputs_check_rejects_a_policy_blind_to_its_inputs():

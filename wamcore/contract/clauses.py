@@ -1082,6 +1082,19 @@ def _prepared_value(prepared, key: str):
     return prepared.model_kwargs.get(key)
 
 
+def _within_limit(adapter: BackboneAdapter, text: str) -> str:
+    """``text`` less its last words until the adapter's tokenizer (if it has one) gives at most
+    ``max_instruction_tokens`` tokens."""
+    tok = getattr(adapter, "tokenizer", None)
+    if tok is None:
+        return text
+    words = text.split(" ")
+    count = lambda t: len(tok(t, add_special_tokens=False, split_special_tokens=True)["input_ids"])  # noqa: E731
+    while len(words) > 1 and count(" ".join(words)) > adapter.spec.max_instruction_tokens:
+        words.pop()
+    return " ".join(words)
+
+
 def check_reference_inputs(subject: ContractSubject, examples: int) -> dict[str, Any]:
     adapter = subject.build()
     probe = BatchRecipe(("open",), (MAIN_VIEW,), 32, 32, 0, None).build()
@@ -1093,8 +1106,9 @@ def check_reference_inputs(subject: ContractSubject, examples: int) -> dict[str,
     @given(recipe=batch_recipes(adapter.supported_views, max_batch=2, words_only=True), size=non_square_sizes())
     def prop(recipe: BatchRecipe, size: tuple[int, int]) -> None:
         _drawn_one()
-        recipe = BatchRecipe(recipe.instructions, recipe.views, size[0], size[1], recipe.image_seed,
-                             recipe.wrist_present)
+        # the backbone's processor does not cut instructions: compare within max_instruction_tokens
+        texts = tuple(_within_limit(adapter, t) for t in recipe.instructions)
+        recipe = BatchRecipe(texts, recipe.views, size[0], size[1], recipe.image_seed, recipe.wrist_present)
         note(repr(recipe))
         batch = recipe.build()
         prepared = _call("prepare()", adapter.prepare, batch)
