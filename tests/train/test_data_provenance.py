@@ -100,4 +100,23 @@ def test_resume_on_a_re_recorded_dataset_is_a_config_change(tmp_path, run_factor
         train(run, Stage2Runner(), progress=False)
     assert train(run, Stage2Runner(), progress=False, allow_config_change=True).last_metrics["step"] == 4
     (rec,) = [json.loads(x) for x in (tmp_path / "stage2" / "config_changes.jsonl").read_text().splitlines()]
-    assert list(rec["changed"]) == ["dataset.fingerprint"]
+    assert sorted(rec["changed"]) == ["dataset.fingerprint", "normalization.sha256"]  # its statistics changed too
+
+
+def test_resume_with_other_normalisation_statistics_is_a_config_change(tmp_path, run_factory):
+    # e.g. a checkpoint from before the statistics left the validation episodes out
+    from wamcore.policy.config import ConfigError
+
+    root = _record(tmp_path / "ds", 0.0)
+    run = run_factory(root, tmp_path, stage2={"steps": 4})
+    train(run, Stage2Runner(), progress=False, stop_after=2)
+    path = tmp_path / "stage2" / "checkpoints" / "step-00000002" / "normalization.json"
+    norm = json.loads(path.read_text())
+    norm.pop("episodes")
+    norm["features"]["action"]["mean"][0] += 0.25
+    path.write_text(json.dumps(norm))
+    with pytest.raises(ConfigError, match=r"cannot resume.*normalization.sha256: '[0-9a-f]{64}' -> '[0-9a-f]{64}'"):
+        train(run, Stage2Runner(), progress=False)
+    assert train(run, Stage2Runner(), progress=False, allow_config_change=True).last_metrics["step"] == 4
+    (rec,) = [json.loads(x) for x in (tmp_path / "stage2" / "config_changes.jsonl").read_text().splitlines()]
+    assert list(rec["changed"]) == ["normalization.sha256"]

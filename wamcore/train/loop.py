@@ -241,6 +241,11 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
                            ckpt.path / "config.json", run.data.dataset)
             saved["dataset"] = configs["dataset"]
         changes = config_changes(saved, configs)
+        # the statistics the run normalises with now, against those it was trained with so far
+        norm_saved, norm_now = ckpt.normalization(), runner.normalization(model)
+        if norm_saved is not None and norm_now is not None and norm_saved != norm_now:
+            digest = lambda d: hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()  # noqa: E731
+            changes["normalization.sha256"] = [digest(norm_saved), digest(norm_now)]
         if changes and not (allow_config_change or spec.allow_config_change):
             listed = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in ((k, *v) for k, v in list(changes.items())[:8]))
             more = f" (and {len(changes) - 8} more)" if len(changes) > 8 else ""
