@@ -171,6 +171,25 @@ def run_processor(rig: ReferenceRig, key: str, batch: CanonicalBatch) -> dict[st
     return {k: v for k, v in out.items() if isinstance(v, torch.Tensor)}
 
 
+def _within_limit(adapter: BackboneAdapter, text: str) -> str:
+    """``text`` less its last words until the adapter's tokenizer (if it has one) gives at most
+    ``max_instruction_tokens`` tokens: the backbone's own processor does not cut instructions."""
+    tok = getattr(adapter, "tokenizer", None)
+    if tok is None:
+        return text
+    words = text.split(" ")
+    count = lambda t: len(tok(t, add_special_tokens=False, split_special_tokens=True)["input_ids"])  # noqa: E731
+    while len(words) > 1 and count(" ".join(words)) > adapter.spec.max_instruction_tokens:
+        words.pop()
+    return " ".join(words)
+
+
+def _limited(adapter: BackboneAdapter, recipe: BatchRecipe) -> BatchRecipe:
+    from dataclasses import replace
+
+    return replace(recipe, instructions=tuple(_within_limit(adapter, t) for t in recipe.instructions))
+
+
 def _draw_recipe(views: tuple[str, ...]):
     """Every view, each of its own size and aspect ratio, compared per view."""
     return batch_recipes(views, max_batch=2, words_only=True, views_differ=True)
@@ -216,6 +235,7 @@ def check_reference_inputs(subject: ContractSubject, examples: int) -> dict[str,
     @given(recipe=_draw_recipe(adapter.supported_views))
     def prop(recipe: BatchRecipe) -> None:
         _drawn_one()
+        recipe = _limited(adapter, recipe)
         note(repr(recipe))
         batch = recipe.build()
         prepared = _call("prepare()", adapter.prepare, batch)
@@ -381,6 +401,7 @@ def check_model_inputs(subject: ContractSubject, examples: int) -> dict[str, Any
     @given(recipe=_draw_recipe(adapter.supported_views))
     def prop(recipe: BatchRecipe) -> None:
         _drawn_one()
+        recipe = _limited(adapter, recipe)
         note(repr(recipe))
         batch = recipe.build()
         prepared = _call("prepare()", adapter.prepare, batch)
