@@ -730,14 +730,9 @@ CASES = [
     (TruncatesACopy, "truncation", 15, "returns a copy"),
     (DefaultProcessorWhenPretrained, "pretrained", 16, "tiny checkpoint loaded through backbone.model"),
     (IgnoresRandomWeights, "pretrained", 16, "weights='random' loaded the checkpoint's weights"),
-<<<<<<< HEAD
     (FetchesSuppliedWeights, "pretrained", 16, "weights='supplied' loaded the checkpoint's weights"),
-    (SquashesImages, "reference_inputs", 17, "backbone's own processor gives"),
-    (DropsPositionIds, "reference_inputs", 17, "'position_ids', which the adapter's prepared inputs lack"),
-=======
     (SquashesImages, "reference_inputs", 17, "input_ids has shape"),
     (DropsPositionIds, "model_inputs", 20, "position ids of sample"),
->>>>>>> i26
     (WrongMiniCPMTargetSizes, "reference_inputs", 17, "target_sizes differs"),
     (ForgetsFinalNorm, "freeze_groups", 18, "belongs to no freeze group"),
     (LenientFreezeGroups, "freeze_groups", 18, "in no freeze group, e.g. 'backbone.language_model.norm.weight'"),
