@@ -87,6 +87,21 @@ def _control_strings(adapter: BackboneAdapter) -> list[str]:
     return list(dict.fromkeys(found))
 
 
+def _refuses_over_limit(adapter: BackboneAdapter, recipe: BatchRecipe, limit: int, declared: str, hint: str) -> None:
+    """An instruction over ``limit`` tokens must be a BatchError naming max_instruction_tokens."""
+    try:
+        _forward_raw(adapter, recipe.build())
+    except BatchError as exc:
+        if "max_instruction_tokens" not in str(exc):
+            raise _violate("instruction", f"an over-limit instruction raised {exc!r}, which does not name "
+                           "max_instruction_tokens") from exc
+    except Exception as exc:
+        raise _wrap(exc, f"an over-limit instruction ({declared})") from exc
+    else:
+        raise _violate("instruction", f"{declared} but an instruction longer than max_instruction_tokens={limit} "
+                       f"was accepted{hint}")
+
+
 def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]:
     adapter = subject.build()
     limit = adapter.spec.max_instruction_tokens
@@ -118,17 +133,8 @@ def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]
     texts = (head + "open the top drawer", head + "close the oven door")
     mode = getattr(subject.adapter_cls, "instruction_overflow", "truncate")
     if mode == "error":
-        try:
-            _forward_raw(short, BatchRecipe((texts[0],), views, 32, 40, 5, None).build())
-        except BatchError as exc:
-            if "max_instruction_tokens" not in str(exc):
-                raise _violate("instruction", f"an over-limit instruction raised {exc!r}, which does not name "
-                               "max_instruction_tokens") from exc
-        except Exception as exc:
-            raise _wrap(exc, "an over-limit instruction (instruction_overflow='error')") from exc
-        else:
-            raise _violate("instruction", f"instruction_overflow='error' but an instruction longer than "
-                           f"max_instruction_tokens={small} was accepted")
+        _refuses_over_limit(short, BatchRecipe((texts[0],), views, 32, 40, 5, None), small,
+                            "instruction_overflow='error'", "")
     elif mode == "truncate":
         a, b = one(texts[0], short), one(texts[1], short)
         d = _max_diff(_sample_states(a, 0), _sample_states(b, 0))
@@ -163,18 +169,9 @@ def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]
         _forward(adapter, batch)
     # where the config says backbone.instruction_overflow: error, an over-limit instruction is refused
     strict = _call("building the adapter", subject.build, max_instruction_tokens=small, instruction_overflow="error")
-    try:
-        _forward_raw(strict, BatchRecipe((texts[0],), views, 32, 40, 5, None).build())
-    except BatchError as exc:
-        if "max_instruction_tokens" not in str(exc):
-            raise _violate("instruction", f"an over-limit instruction raised {exc!r}, which does not name "
-                           "max_instruction_tokens") from exc
-    except Exception as exc:
-        raise _wrap(exc, "an over-limit instruction (backbone.instruction_overflow='error')") from exc
-    else:
-        raise _violate("instruction", f"backbone.instruction_overflow='error' but an instruction longer than "
-                       f"max_instruction_tokens={small} was accepted (limit instructions with "
-                       "BackboneAdapter.limit_instruction)")
+    _refuses_over_limit(strict, BatchRecipe((texts[0],), views, 32, 40, 5, None), small,
+                        "backbone.instruction_overflow='error'",
+                        " (limit instructions with BackboneAdapter.limit_instruction)")
     return {"control_strings": len(strings), "overflow": mode}
 
 
