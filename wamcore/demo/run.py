@@ -46,8 +46,9 @@ class DemoSize(StrictModel):
     eval_trials: PositiveInt = 1
     eval_max_steps: PositiveInt = 120
     workers: PositiveInt = 2
-    #: the ci size is a smoke run too short for stage 1 to learn: keep its collapsed latent
-    allow_collapsed_latent: bool = False
+    #: the demo shows every part run, so it reports the latent's health (README.md of the report)
+    #: instead of stopping on a collapsed one; `wamcore train` and `wamcore learn` stop
+    allow_collapsed_latent: bool = True
 
 
 SIZES: dict[str, DemoSize] = {
@@ -56,8 +57,7 @@ SIZES: dict[str, DemoSize] = {
                         val_episodes=2, eval_tasks=(0, 1), eval_max_steps=120),
     # the same path at the smallest size that still exercises every stage (CI)
     "ci": DemoSize(record_tasks=(0,), record_trials=2, stage1_steps=30, stage1_batch=8, stage2_steps=8,
-                   stage2_batch=4, val_episodes=1, eval_tasks=(0,), eval_max_steps=16, workers=1,
-                   allow_collapsed_latent=True),
+                   stage2_batch=4, val_episodes=1, eval_tasks=(0,), eval_max_steps=16, workers=1),
 }
 SUITE = "libero_object"
 
