@@ -480,7 +480,7 @@ def stage2_health(policy: WorldActionPolicy, val_ds, step: int, health, batch_si
 
     if val_ds is None or len(val_ds) == 0:
         raise HealthError("stage-2 health needs held-out windows (data.val_episodes >= 1)")
-    idx = [i for i in _even(len(val_ds), 4 * health.max_pairs)]
+    idx = _even(len(val_ds), 4 * health.max_pairs)
     dev = next(policy.expert.parameters()).device
     acc: dict[str, list] = {k: [] for k in ("z_hat", "z_star", "h_t", "h_f")}
     eps, frs = [], []

@@ -385,7 +385,7 @@ def stage1_loss(
         mask = torch.ones_like(delta_s, dtype=torch.bool) if state_mask is None else state_mask
         state_loss = masked_state_l2(pred_delta_s.float(), delta_s.float(), mask)
     kl = kl_standard_normal(mu.float(), logvar.float())
-    penalty = kl_penalty(mu.float(), logvar.float(), spec.kl_free_bits) if spec.kl_free_bits > 0 else kl
+    penalty = kl_penalty(mu.float(), logvar.float(), spec.kl_free_bits)
     total = future_loss + spec.lambda_state * state_loss + spec.beta_kl * penalty
     return {"future": future_loss, "state": state_loss, "kl": kl, "total": total}
 
