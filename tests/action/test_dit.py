@@ -247,3 +247,38 @@ def test_sample_temperature_scales_the_start_and_zero_makes_chunks_deterministic
     torch.testing.assert_close(half.sample(ctx, vis, state, noise=noise), model.sample(ctx, vis, state, noise=0.5 * noise))
     with pytest.raises(ValueError, match="sample_temperature"):
         _spec(sample_temperature=1.5)
+
+
+def test_action_weights_scale_each_dimension_by_its_share_of_the_mean():
+    spec = _spec()
+    model = FlowDiTExpert(spec)
+    _randomise(model)
+    ctx, vis, state = _inputs(spec)
+    a = torch.randn(2, 10, 7)
+    mask = torch.ones(2, 10, dtype=torch.bool)
+
+    def loss(w):
+        return model.loss(a, mask, ctx, vis, state, num_noise_samples=2,
+                          generator=torch.Generator().manual_seed(3), dim_weights=w)
+
+    plain = loss(None).detach()
+    torch.testing.assert_close(loss(torch.full((7,), 5.0)).detach(), plain)  # only relative weights count
+    # one dimension alone: its error times 7 (its weight over the mean weight)
+    per_dim = [loss(torch.eye(7)[d]).detach() / 7 for d in range(7)]
+    torch.testing.assert_close(sum(per_dim), plain, rtol=1e-5, atol=1e-6)
+    assert len({round(float(x), 6) for x in per_dim}) == 7
+    with pytest.raises(ValueError, match=r"dim_weights must have shape \(7,\)"):
+        loss(torch.ones(6))
+
+
+def test_action_weights_are_checked_against_the_action_dim():
+    from wamcore.policy.config import Stage2LossSpec
+    from wamcore.policy.presets import tiny_policy_config
+
+    cfg = tiny_policy_config("qwen35").model_dump(mode="json")
+    with pytest.raises(ValueError, match="loss.action_weights has 3 weights, action.action_dim is 7"):
+        type(tiny_policy_config("qwen35")).model_validate({**cfg, "loss": {"action_weights": [1, 1, 1]}})
+    with pytest.raises(ValueError, match="loss.action_weights"):
+        Stage2LossSpec(action_weights=(1, -1, 1, 1, 1, 1, 1))
+    with pytest.raises(ValueError, match="not all 0"):
+        Stage2LossSpec(action_weights=(0,) * 7)

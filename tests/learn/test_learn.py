@@ -627,3 +627,23 @@ def test_success_vs_steps_counts_each_checkpoint_and_baseline(tmp_path):
     assert data["points"]["no_subgoal/libero_object"][0]["success_rate"] == 0.5
     assert data["baselines"] == {"replay_first/libero_object": 0.75, "replay_first/libero_object_swap": 0.0}
     assert (tmp_path / "success_vs_steps.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and got["png"]
+
+
+def test_own_spec_is_the_recording_over_its_training_placements():
+    """Rung 2: the recording's own placements (same seed, anchors, yaw range, jitter), cameras on,
+    the held-out last episodes left out; the recording levers reach the placement spec."""
+    from wamcore.learn.recipe import DEFAULT_STEPS, STEPS, RecipeSize, own_spec, record_spec
+
+    size = RecipeSize(demos_per_task=6, val_episodes=1, yaw_range=0.0, jitter=0.02, anchored=("basket_1",))
+    rec, own = record_spec(size), own_spec(size)
+    assert own.placements == rec.placements and rec.placements.yaw_range == 0.0 and rec.placements.jitter == 0.02
+    assert own.trials_per_task == 5 and own.render_cameras and own.suites == rec.suites
+    assert own.policy_image_size == rec.policy_image_size and own.seed == rec.seed
+    assert record_spec(RecipeSize()).placements.yaw_range == pytest.approx(np.pi / 6)  # the default is unchanged
+    assert "own" in STEPS and "own" not in DEFAULT_STEPS
+    with pytest.raises(ValueError, match="leaves no training placement"):
+        own_spec(RecipeSize(demos_per_task=2, val_episodes=2))
+    with pytest.raises(ValueError, match="one task"):
+        own_spec(RecipeSize(tasks=(0, 1)))
+    with pytest.raises(ValueError, match="yaw_range"):
+        RecipeSize(yaw_range=4.0)

@@ -78,3 +78,19 @@ def test_valid_count_is_the_divisor(policy):
                                            time=torch.rand(B * n, generator=gen), valid_count=1.5)
     for k in ("subgoal", "distill"):
         torch.testing.assert_close(given_count[k], local[k] * 3 / 1.5)
+
+
+def test_loss_action_weights_reach_the_flow_loss(policy):
+    """The config's loss.action_weights weigh L_flow: weighting one dimension alone gives that
+    dimension's share, and the shares of all dimensions add up to the unweighted loss."""
+    batch = _batch(policy, [True] * B)
+    plain = _losses(policy, batch)["flow"]
+    d = policy.config.action.action_dim
+    parts = []
+    for k in range(d):
+        one = WorldActionPolicy(policy.config.model_copy(update={"loss": policy.config.loss.model_copy(
+            update={"action_weights": tuple(1.0 if i == k else 0.0 for i in range(d))})}))
+        one.load_state_dict(policy.state_dict())
+        parts.append(_losses(one.eval(), batch)["flow"] / d)
+    torch.testing.assert_close(sum(parts), plain, rtol=1e-5, atol=1e-6)
+    assert min(parts) < 0.9 * max(parts)

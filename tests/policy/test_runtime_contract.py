@@ -59,3 +59,62 @@ def test_another_image_size_is_an_error_naming_the_view(trained, size):
     with pytest.raises(ObservationError, match=rf"images\['main'\] have shape \[2, {size}, {size}, 3\].*"
                                                r"\(B, 32, 32, 3\)"):
         policy.predict(_obs(["main", "wrist"], size=size))
+
+
+def _at(obs, steps):
+    return ObservationBatch(obs.instructions, obs.images, obs.state, obs.episode_ids, np.asarray(steps))
+
+
+def test_chunk_ensemble_blends_the_steps_the_last_chunk_covered(trained):
+    """expert.chunk_ensemble = w: a replan's steps that the episode's previous chunk covered are
+    (1 - w) new + w previous; the rest, a new episode and w = 0 are the policy's own chunks."""
+    plain = load_policy(trained)
+    blended = load_policy(trained)
+    w = 0.25
+    cfg = blended.policy.config
+    blended.policy.config = cfg.model_copy(update={"expert": cfg.expert.model_copy(update={"chunk_ensemble": w})})
+    # (the same as load_policy(..., inference={"chunk_ensemble": w}), tested below)
+    assert blended.config.expert.chunk_ensemble == w
+    obs = _obs(["main", "wrist"])
+    first, second = plain.predict(_at(obs, [0, 0])), plain.predict(_at(obs, [3, 0]))
+    b_first, b_second = blended.predict(_at(obs, [0, 0])), blended.predict(_at(obs, [3, 0]))
+    np.testing.assert_array_equal(b_first, first)  # nothing to blend with yet
+    h = first.shape[1]
+    # episode 0 replanned 3 steps on: its first h - 3 steps overlap the previous chunk
+    np.testing.assert_allclose(b_second[0, : h - 3], (1 - w) * second[0, : h - 3] + w * first[0, 3:], rtol=1e-6)
+    np.testing.assert_array_equal(b_second[0, h - 3:], second[0, h - 3:])
+    np.testing.assert_array_equal(b_second[1], second[1])  # episode 1 asked again at the same step
+    assert not np.allclose(second[0, : h - 3], first[0, 3:])  # the blend did change something
+    blended.reset(["ep0"])
+    np.testing.assert_array_equal(blended.predict(_at(obs, [6, 6]))[0], plain.predict(_at(obs, [6, 6]))[0])
+
+
+def test_chunk_ensemble_is_validated():
+    from wamcore.action import FlowExpertSpec
+
+    base = dict(backbone_width=8, feature_dim=8, num_visual_tokens=4, hidden=8, heads=2, layers=3)
+    assert FlowExpertSpec(**base).chunk_ensemble == 0.0
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="chunk_ensemble"):
+            FlowExpertSpec(**base, chunk_ensemble=bad)
+
+
+def test_inference_fields_are_set_at_load_and_recorded(trained):
+    from wamcore.eval.policies import resolve_policy
+    from wamcore.policy.runtime import with_inference
+
+    p = resolve_policy(str(trained), weights="raw", inference={"sample_temperature": 0.0, "chunk_ensemble": 0.5})
+    assert p.policy.expert.spec.sample_temperature == 0.0 and p.config.expert.chunk_ensemble == 0.5
+    assert p.metadata()["inference"]["sample_temperature"] == 0.0
+    assert p.metadata()["inference"]["chunk_ensemble"] == 0.5
+    obs = _obs(["main", "wrist"])
+    # temperature 0: the chunk no longer depends on the (episode, step) noise; at 1 it does
+    cold, warm = load_policy(trained, inference={"sample_temperature": 0.0}), load_policy(trained)
+    np.testing.assert_allclose(cold.predict(_at(obs, [5, 5])), cold.predict(_at(obs, [9, 9])), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(warm.predict(_at(obs, [5, 5])), warm.predict(_at(obs, [9, 9])))
+    with pytest.raises(ValueError, match=r"inference fields \['lr'\]"):
+        with_inference(p.config, {"lr": 1.0})
+    with pytest.raises(ValueError, match="chunk_ensemble"):
+        load_policy(trained, inference={"chunk_ensemble": 2.0})
+    with pytest.raises(ValueError, match="apply to a checkpoint or export folder"):
+        resolve_policy("zero", inference={"sample_temperature": 0.0})

@@ -194,3 +194,54 @@ def test_cli_overrides_build_the_spec(tmp_path):
     args = build_parser().parse_args(["record", "--policy", "scripted", "--preset", str(f), "--max-steps", "50",
                                       "--out", str(tmp_path / "o")])
     assert build_spec(args).suites == (SuiteSpec(name="libero_object", tasks=(1,), max_steps=50),)
+
+
+def test_noise_injection_executes_noisy_actions_and_records_the_clean_ones(tmp_path):
+    """RecordOptions.action_noise: the env gets the scripted action plus noise (the states drift
+    from a clean recording of the same episode), the dataset keeps the scripted action itself."""
+    spec = _spec((0,), max_steps=24)
+    noisy_policy = SpyExpert()
+    noisy_opts = RecordOptions(action_noise=(0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0), noise_seed=3, keep_failures=True)
+    handed = []
+    record_dataset(noisy_policy, spec, tmp_path / "noisy", options=noisy_opts, progress=False, tap=handed.append)
+    clean = []
+    record_dataset(make_scripted_policy(), spec, tmp_path / "clean", options=RecordOptions(keep_failures=True),
+                   progress=False, tap=clean.append)
+    rec, ref = handed[0], clean[0]
+    for ids, steps, _, state, chunks in noisy_policy.calls:
+        s = int(steps[0])
+        np.testing.assert_array_equal(rec.state[s], state[0])
+        sent = np.clip(chunks[0, : spec.actions_per_chunk], -1, 1)
+        sent[:, 6] = np.where(sent[:, 6] > 0, 1.0, -1.0)
+        k = min(len(sent), rec.steps - s)
+        np.testing.assert_array_equal(rec.action[s : s + k], sent[:k].astype(np.float32))  # the clean labels
+    drift = np.abs(rec.state[8:, :3] - ref.state[8:, :3]).max()
+    assert drift > 0.005, drift  # the executed actions were not the recorded ones
+    saved = json.loads((tmp_path / "noisy" / RECORD_FILE).read_text())
+    assert saved["record"]["action_noise"] == [0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0]
+    # a resumed recording with other noise is refused, naming the field; nothing is lost
+    with pytest.raises(RecordError, match=r"record\.action_noise"):
+        record_dataset(make_scripted_policy(), spec, tmp_path / "noisy", progress=False,
+                       options=RecordOptions(action_noise=(0.1,) * 3 + (0.0,) * 4, keep_failures=True))
+    assert LeRobotDataset(tmp_path / "noisy").num_episodes == 1
+
+
+def test_noise_settings_that_cannot_apply_are_errors(tmp_path):
+    from wamcore.eval.runner import run_eval
+    from wamcore.eval.worker import noisy_action
+
+    with pytest.raises(ValueError, match="action_noise"):
+        RecordOptions(action_noise=(0.1, 0.1))
+    with pytest.raises(ValueError, match="action_noise"):
+        RecordOptions(action_noise=(0.1, -0.1, 0, 0, 0, 0, 0))
+    with pytest.raises(EvalInputError, match="action_noise"):
+        run_eval(make_scripted_policy(), _spec((0,), 4), tmp_path / "e", action_noise={"std": [0.1] * 7, "seed": 0},
+                 progress=False)
+    job = {"suite": "libero_object", "task": 0, "episode": 2}
+    a = np.array([0.9, 0, 0, 0, 0, 0, 1.0])
+    spec = _spec((0,), 4)
+    one, two = (noisy_action(a, {"std": [0.5] * 6 + [0.0], "seed": 1}, job, 5, spec) for _ in range(2))
+    np.testing.assert_array_equal(one, two)  # seeded by the key and step
+    assert np.all(np.abs(one) <= 1) and one[6] == 1.0 and not np.allclose(one[:6], a[:6])
+    other = noisy_action(a, {"std": [0.5] * 6 + [0.0], "seed": 1}, job, 6, spec)
+    assert not np.allclose(other, one)

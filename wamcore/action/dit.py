@@ -213,9 +213,11 @@ class FlowDiTExpert(nn.Module):
         context_mask: torch.Tensor | None = None,
         noise: torch.Tensor | None = None,
         time: torch.Tensor | None = None,
+        dim_weights: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Masked MSE between v_eta and the straight-path target; each batch element gets
-        ``num_noise_samples`` independent (noise, time) draws. Mean over valid (step, dim).
+        ``num_noise_samples`` independent (noise, time) draws. Mean over valid (step, dim);
+        ``dim_weights`` (d_a,) scales each dimension's error (divided by their mean).
 
         ``noise`` (B n, H, d_a) and ``time`` (B n,), sample-major, may be drawn by the caller
         (the trainer draws them for the global batch, so ranks match one process)."""
@@ -247,7 +249,13 @@ class FlowDiTExpert(nn.Module):
         noise = noise.float()
         x_t = flow.interpolate(noise, data, t, s.noise_at)
         target = flow.target_velocity(noise, data, s.noise_at)
-        err = (self.velocity(x_t, t, cache).float() - target).pow(2).sum(-1)  # (B n, H)
+        sq = (self.velocity(x_t, t, cache).float() - target).pow(2)
+        if dim_weights is not None:
+            w = torch.as_tensor(dim_weights, dtype=torch.float32, device=sq.device)
+            if tuple(w.shape) != (s.action_dim,):
+                raise ValueError(f"dim_weights must have shape ({s.action_dim},), got {tuple(w.shape)}")
+            sq = sq * (w / w.mean())
+        err = sq.sum(-1)  # (B n, H)
         # mean over each sample's valid steps, then over samples: N ranks then average to
         # exactly the loss of one process on the global batch
         m = mask.float()

@@ -37,6 +37,10 @@ class FlowExpertSpec(StrictModel):
     #: inference only: the starting noise is scaled by this (1: the trained distribution; 0: a
     #: deterministic chunk from the zero start, no sampling noise between calls)
     sample_temperature: float = Field(default=1.0, ge=0.0, le=1.0)
+    #: inference only: temporal ensembling across replans. A new chunk's steps that the
+    #: episode's previous chunk also covered become (1 - w) new + w previous (the previous one
+    #: itself blended): w = 0 is off, larger w smooths more and reacts later
+    chunk_ensemble: float = Field(default=0.0, ge=0.0, lt=1.0)
     noise_at: Literal["t0", "t1"] = "t0"
     time_sampling: Literal["uniform", "beta"] = "uniform"
     time_beta_alpha: PositiveFloat = 1.5

@@ -23,6 +23,14 @@ def register(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--report", action="store_true",
                    help="at the end, write the rollout report (one HTML page) to OUT/report/index.html")
+    learned = p.add_argument_group("a checkpoint or export --policy")
+    learned.add_argument("--weights", choices=["auto", "raw", "ema"], default="auto",
+                         help="a checkpoint's raw weights or their moving average (train.ema); auto: the average "
+                              "where the checkpoint has one")
+    learned.add_argument("--sample-temperature", type=float, metavar="T",
+                         help="scale of the flow expert's starting noise (0: deterministic chunks); default: saved")
+    learned.add_argument("--chunk-ensemble", type=float, metavar="W",
+                         help="blend each replan with the previous chunk's overlap, weight W in [0, 1); default: saved")
     from wamcore.overrides import add_set_arg
     from wamcore.serve.openpi import add_layout_args
 
@@ -61,6 +69,9 @@ def run(args) -> int:
         spec = build_spec(args)
         shard = parse_shard(args.shard)
         if args.policy_url:
+            if args.weights != "auto" or args.sample_temperature is not None or args.chunk_ensemble is not None:
+                raise ValueError("--weights, --sample-temperature and --chunk-ensemble apply to a --policy folder; "
+                                 "a --policy-url server samples as it was started")
             from wamcore.serve.client import RemotePolicy
             from wamcore.serve.openpi import layout_from_args
             from wamcore.serve.server import read_api_key
@@ -69,9 +80,14 @@ def run(args) -> int:
                                   api_key=read_api_key(args.api_key_file))
             info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name")}
         else:
-            policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision)
+            inference = {k: v for k, v in (("sample_temperature", args.sample_temperature),
+                                           ("chunk_ensemble", args.chunk_ensemble)) if v is not None}
+            policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision,
+                                    weights=args.weights, inference=inference)
             info = {"policy": args.policy, "name": policy.metadata().get("name"),
-                    **({"revision": args.revision} if args.revision else {})}
+                    **({"revision": args.revision} if args.revision else {}),
+                    **({"weights": args.weights} if args.weights != "auto" else {}),
+                    **({"inference": inference} if inference else {})}
     except (ValueError, ValidationError, OSError, TypeError) as exc:  # a --spec, --shard or --policy it cannot use
         raise UsageError(str(exc)) from exc
     try:

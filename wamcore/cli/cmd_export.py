@@ -12,6 +12,9 @@ def register(sub) -> None:
     p.add_argument("--device", default="cpu", help="device the reachability trace runs on")
     p.add_argument("--overwrite", action="store_true", help="replace an existing export folder")
     p.add_argument("--seed", type=int, default=0, help="seed of the probe inputs")
+    p.add_argument("--weights", choices=["auto", "raw", "ema"], default="auto",
+                   help="the checkpoint's raw weights or their moving average (train.ema); auto: the "
+                        "average where the checkpoint has one (default)")
     p.set_defaults(func=run_export)
 
     v = sub.add_parser("verify", help="check an export against its training checkpoint, key by key")
@@ -33,12 +36,12 @@ def run_export(args) -> int:
 
     try:
         result = export_checkpoint(args.checkpoint, args.out, device=args.device, overwrite=args.overwrite,
-                                   seed=args.seed)
+                                   seed=args.seed, weights=args.weights)
     except FileExistsError as exc:
         raise UsageError(f"{exc}; --overwrite replaces it") from exc
     s = result.summary()
     k = s["keys"]
-    print(f"wrote {s['path']}: {k['retained']} retained, {k['training_only']} training-only, {k['alias']} alias keys; "
+    print(f"wrote {s['path']} from the {result.weights} weights: {k['retained']} retained, {k['training_only']} training-only, {k['alias']} alias keys; "
           f"unique parameters {s['raw_unique_params']:,} raw -> {s['deploy_unique_params']:,} deploy "
           f"({s['change_pct']:+.2f}%)")
     return 0

@@ -9,11 +9,11 @@ def register(sub) -> None:
     p = sub.add_parser("learn", help="the CPU recipe: demonstrations -> trained policy -> held-out evaluation",
                        description="Every step resumes: rerun with the same --out to continue.")
     own = p.add_subparsers(dest="learn_command", metavar="ACTION")
-    r = own.add_parser("run", help="run recipe steps (default: all, in order)")
+    r = own.add_parser("run", help="run recipe steps (default: all but own, in order)")
     r.add_argument("--out", required=True, help="recipe folder (dataset, frame cache, checkpoints, eval results)")
     r.add_argument("--size", default="cpu",
                    help="cpu (the recipe), ci (every step, tiny) or a JSON/YAML file of RecipeSize fields")
-    r.add_argument("--steps", nargs="+", help="some of: record check stage1 stage2 eval baseline plot")
+    r.add_argument("--steps", nargs="+", help="some of: record check stage1 stage2 eval own baseline plot (default: all but own)")
     r.add_argument("--backbone", default="qwen3vl", help="adapter of the cpu preset (default qwen3vl)")
     r.add_argument("--ablate-subgoal", action="store_true",
                    help="the subgoal ablation: the expert reads h_t alone (own stage-2 folder, same data and seed)")
@@ -60,10 +60,10 @@ def run(args) -> int:
     from pydantic import ValidationError
 
     from wamcore.errors import UsageError, WamcoreError
-    from wamcore.learn.recipe import STEPS, run_recipe
+    from wamcore.learn.recipe import DEFAULT_STEPS, run_recipe
 
     try:
-        result = run_recipe(args.out, args.size, backbone=args.backbone, steps=tuple(args.steps or STEPS),
+        result = run_recipe(args.out, args.size, backbone=args.backbone, steps=tuple(args.steps or DEFAULT_STEPS),
                             ablate_subgoal=args.ablate_subgoal, mujoco_gl=args.mujoco_gl,
                             progress=not args.no_progress, stage2_stop_at=args.stage2_stop_at,
                             overrides=args.overrides)

@@ -113,7 +113,8 @@ def check_policy(policy: Any, where: str) -> ActionChunkPolicy:
     return policy
 
 
-def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None) -> ActionChunkPolicy:
+def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None, weights: str = "auto",
+                   inference: dict | None = None) -> ActionChunkPolicy:
     """Build the policy that ``--policy REF`` names; ``revision`` pins a hub id (``org/name``: a
     deploy export or stage-2 checkpoint fetched through :func:`wamcore.export.hub.from_pretrained`,
     JSON and safetensors only, no remote code)."""
@@ -121,6 +122,9 @@ def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None) -> A
 
     if revision is not None and not is_hub_id(ref):
         raise ValueError(f"--revision {revision}: only applies to a hub id (org/name), not --policy {ref}")
+    if (weights != "auto" or inference) and not Path(ref).is_dir():
+        raise ValueError(f"--weights, --sample-temperature and --chunk-ensemble apply to a checkpoint or export "
+                         f"folder, not --policy {ref}")
     if is_hub_id(ref):
         return check_policy(from_pretrained(ref, revision=revision), f"wamcore.export.hub.from_pretrained({ref!r})")
     if ref == "zero":
@@ -152,7 +156,8 @@ def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None) -> A
         except ImportError as exc:
             raise ValueError(f"--policy {ref}: loading a checkpoint folder needs wamcore.policy.load_policy, "
                              f"not available here ({exc})") from exc
-        return check_policy(load_policy(path), f"wamcore.policy.load_policy({ref!r})")
+        return check_policy(load_policy(path, weights=weights, inference=inference),
+                            f"wamcore.policy.load_policy({ref!r})")
     if ":" in ref:
         from wamcore.eval.worker import load_callable
 

@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Literal
 
-from pydantic import NonNegativeInt
+from pydantic import NonNegativeInt, model_validator
 
 from wamcore.errors import WamcoreError
 from wamcore.eval.libero_env import EvalInputError, resolve_tasks
@@ -67,6 +67,18 @@ class RecordOptions(StrictModel):
     #: bit); "video": MP4 (smaller, lossy: ~36 dB against the raw render at 64 px)
     camera_dtype: Literal["video", "image"] = "video"
     robot_type: str = "panda"
+    #: noise injection (recovery data): the spread of Gaussian noise added to every executed
+    #: action, one per action dimension (None: off). The recorded action stays the policy's
+    #: clean one, so the demonstrations show it correcting states it would not reach alone
+    action_noise: tuple[float, ...] | None = None
+    noise_seed: int = 0
+
+    @model_validator(mode="after")
+    def _noise(self) -> "RecordOptions":
+        n = self.action_noise
+        if n is not None and (len(n) != 7 or any(not (x >= 0) for x in n)):
+            raise ValueError(f"action_noise={list(n)}: expected 7 non-negative spreads (one per action dimension)")
+        return self
 
 
 def _config(spec: EvalSpec, options: RecordOptions, policy_info: dict[str, Any]) -> dict[str, Any]:
@@ -183,7 +195,9 @@ def record_dataset(
                            progress=progress, mujoco_gl=mujoco_gl, observer=observe,
                            after_success_steps=options.after_success_steps,
                            stop_on_policy_done=options.stop_on_policy_done, skip_keys=skip,
-                           progress_desc="record")
+                           progress_desc="record",
+                           action_noise=None if options.action_noise is None else
+                           {"std": list(options.action_noise), "seed": options.noise_seed})
     info = json.loads((out / "meta" / "info.json").read_text())  # written by finalize on leaving the block
     return {**counts, "episodes": info["total_episodes"], "frames": info["total_frames"],
             "wall_s": round(time.time() - t0, 2), "eval": summary}

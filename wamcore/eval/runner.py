@@ -101,10 +101,10 @@ class _Worker:
 class _Pool:
     def __init__(self, n: int, spec: EvalSpec, extractor: str | None, extractor_kwargs: dict, video_dir: str | None,
                  mujoco_gl: str, record_steps: bool = False, after_success_steps: int = 0, on_demand: bool = True,
-                 video_every: int = 1):
+                 video_every: int = 1, action_noise: dict | None = None):
         self.ctx = mp.get_context("spawn")  # a fresh process per rendering context; never fork a GL state
         self.args = (spec.model_dump_json(), extractor, extractor_kwargs, video_dir, mujoco_gl, record_steps,
-                     after_success_steps, on_demand, video_every)
+                     after_success_steps, on_demand, video_every, action_noise)
         self.workers = [self._spawn() for _ in range(n)]
 
     def _spawn(self) -> _Worker:
@@ -187,6 +187,7 @@ def run_eval(
     progress_desc: str = "LIBERO eval",
     render: str = "on_demand",
     video_fps: int = CONTROL_HZ,
+    action_noise: dict | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``policy`` on every pending episode of ``spec`` (this shard), appending to ``out``.
 
@@ -201,6 +202,11 @@ def run_eval(
     ``render``: ``"on_demand"`` renders the cameras only at the steps whose observation is read
     (chunk boundaries, and video frames at ``video_fps``); ``"every_step"`` renders at every
     step as robosuite does. Both give the same episodes, bit for bit (tests/eval).
+
+    ``action_noise`` (recording only: ``{"std": [7 floats], "seed": int}``): every executed
+    action gets Gaussian noise of that spread per dimension (drawn per episode key and step from
+    the seed), while the observer's recorded action stays the policy's clean one, so the
+    demonstrations show the policy correcting states it would not reach on its own.
     """
     if render not in RENDER_MODES:
         raise ValueError(f"render must be one of {RENDER_MODES}, got {render!r}")
@@ -212,6 +218,8 @@ def run_eval(
     if observer is not None and not spec.render_cameras:
         raise EvalInputError("recording needs camera rendering, but the eval spec has render_cameras=false")
     recording = observer is not None
+    if action_noise is not None and not recording:
+        raise EvalInputError("action_noise: only a recording (an observer) executes noisy actions")
     status_fn = getattr(policy, "status", None) if recording else None
     status_fn = status_fn if callable(status_fn) else None
     if video and not spec.render_cameras:
@@ -265,7 +273,8 @@ def run_eval(
     try:
         if todo:
             pool = _Pool(min(workers, len(todo)), spec, extractor, dict(meta.get("privileged_extractor_kwargs", {})),
-                         video_dir, mujoco_gl, recording, after_success_steps, render == "on_demand", video_every)
+                         video_dir, mujoco_gl, recording, after_success_steps, render == "on_demand", video_every,
+                         action_noise)
 
         def lost(w: _Worker) -> None:
             """``w``'s process died (or its pipe broke): its episode is retried once on a fresh worker."""

@@ -53,9 +53,27 @@ def _make_extractor(ref: str | None, kwargs: dict[str, Any]) -> Callable | None:
     return call
 
 
+def noisy_action(action, noise: dict, job: dict, step: int, spec):
+    """``action`` plus Gaussian noise of ``noise["std"]`` per dimension, drawn from the seed, the
+    episode key and the step (the same episode records the same noise), clipped to [-1, 1] when
+    the spec clips; a gripper dimension with noise is binarised again."""
+    import hashlib
+
+    import numpy as np
+
+    key = f"{noise['seed']}|{job['suite']}|{job['task']}|{job['episode']}|{step}"
+    rng = np.random.default_rng(int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "little"))
+    a = np.asarray(action, dtype=np.float64) + rng.normal(size=len(action)) * np.asarray(noise["std"], dtype=np.float64)
+    if spec.clip_actions:
+        a = np.clip(a, -1.0, 1.0)
+    if spec.binarize_gripper and noise["std"][-1] > 0:
+        a[-1] = 1.0 if a[-1] > 0 else -1.0
+    return a
+
+
 def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwargs: dict, video_dir: str | None,
                 mujoco_gl: str, record_steps: bool = False, after_success_steps: int = 0, on_demand: bool = True,
-                video_every: int = 1) -> None:
+                video_every: int = 1, action_noise: dict | None = None) -> None:
     os.environ["MUJOCO_GL"] = mujoco_gl  # before anything imports mujoco
     import numpy as np
 
@@ -150,7 +168,9 @@ def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwarg
             elif kind == "act" and record_steps:
                 for a in msg[1]:
                     sent = postprocess_action(a, spec)
-                    executed.append((current_view[0], current_view[1], sent))
+                    executed.append((current_view[0], current_view[1], sent))  # the clean action is the label
+                    if action_noise is not None:
+                        sent = noisy_action(sent, action_noise, job, step, spec)
                     obs, _, done, _ = env.step(sent)
                     step += 1
                     if done and first_success is None and step <= job["max_steps"]:

@@ -44,11 +44,19 @@ class SourcePolicy:
     tensors: dict[str, torch.Tensor]  # the checkpoint file's tensors, as stored
     normalizer: Normalizer
     normalization: dict
+    weights: str = "raw"  # which of the checkpoint's files: raw (model.safetensors) or ema
+
+    @property
+    def weights_path(self) -> Path:
+        from wamcore.train.checkpoint import EMA_FILE, MODEL_FILE
+
+        return self.path / (EMA_FILE if self.weights == "ema" else MODEL_FILE)
 
 
 def load_source(checkpoint: str | Path, device: str | torch.device = "cpu",
-                build: SourceBuilder | None = None) -> SourcePolicy:
-    """The training policy from a stage-2 checkpoint, loaded strictly, plus its raw tensors."""
+                build: SourceBuilder | None = None, weights: str = "auto") -> SourcePolicy:
+    """The training policy from a stage-2 checkpoint, loaded strictly, plus its tensors as
+    stored: ``weights`` ``auto`` (the moving average where the run kept one), ``raw`` or ``ema``."""
     from wamcore.policy.model import WorldActionPolicy
 
     from wamcore.policy.config import with_supplied_weights
@@ -57,14 +65,15 @@ def load_source(checkpoint: str | Path, device: str | torch.device = "cpu",
     config = PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json"))
     # built without pretrained weights (the checkpoint supplies every tensor); the export records ``config``
     policy = (build or WorldActionPolicy)(with_supplied_weights(config))
-    tensors = ckpt.weights()
-    load_into(policy, tensors, ckpt.path / "model.safetensors")
+    which = ckpt.resolve_weights(weights)
+    tensors = ckpt.weights(which)
+    load_into(policy, tensors, ckpt.weights_file(which))
     norm = ckpt.normalization()
     if norm is None:
         raise CheckpointError(f"{ckpt.path / 'normalization.json'}: missing (an export needs the statistics)")
     normalizer = Normalizer.from_json(norm, source=str(ckpt.path / "normalization.json"))
     policy.normalizer = normalizer
-    return SourcePolicy(ckpt.path, ckpt.step, config, policy.to(device).eval(), tensors, normalizer, norm)
+    return SourcePolicy(ckpt.path, ckpt.step, config, policy.to(device).eval(), tensors, normalizer, norm, which)
 
 
 @dataclass
@@ -73,6 +82,7 @@ class ExportResult:
     trace: ReachabilityTrace
     classification: Classification
     counts: dict
+    weights: str = "raw"
 
     def summary(self) -> dict:
         return {"path": str(self.path), **{k: v for k, v in self.counts.items() if k != "groups"}}
@@ -86,21 +96,21 @@ def inference_keys(classification: Classification) -> list[str]:
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, *, device: str | torch.device = "cpu",
                       overwrite: bool = False, seed: int = 0, build_source: SourceBuilder | None = None,
-                      build_inference: Callable | None = None) -> ExportResult:
+                      build_inference: Callable | None = None, weights: str = "auto") -> ExportResult:
     out = Path(out)
     if out.exists() and not overwrite:  # before the (slow) trace
         raise FileExistsError(f"{out}: already exists (refusing to overwrite)")
-    src = load_source(checkpoint, device=device, build=build_source)
+    src = load_source(checkpoint, device=device, build=build_source, weights=weights)
     probes = probe_inputs(src.policy, seed=seed, device=device)
     logger.info("tracing what inference reaches in %s", src.path)
     trace = trace_reachability(src.policy, probes)
     cls = classify(src.policy, trace)
     missing = sorted(set(src.tensors) - set(cls.classes))
     if missing:  # load_into is strict, so this means the live state dict lost a key
-        raise ExportError(f"{src.path / 'model.safetensors'}: keys {missing[:5]} are not in the policy's state dict")
+        raise ExportError(f"{src.weights_path}: keys {missing[:5]} are not in the policy's state dict")
     for k, twin in cls.twins.items():
         if not bitwise_equal(src.tensors[k], src.tensors[twin]):
-            raise ExportError(f"{src.path / 'model.safetensors'}: key {k!r} is an alias of {twin!r} in the policy "
+            raise ExportError(f"{src.weights_path}: key {k!r} is an alias of {twin!r} in the policy "
                               "but the stored copies differ; refusing to drop it")
     retained = {k: src.tensors[k].contiguous() for k, c in cls.classes.items() if c == RETAINED}
     arch = architecture_sha256({k: src.tensors[k] for k in inference_keys(cls)})
@@ -113,8 +123,8 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, device: str | 
             format=FORMAT, format_version=FORMAT_VERSION,
             policy_class="wamcore.export.inference.InferencePolicy",
             architecture_sha256=arch,
-            source={"checkpoint": str(src.path), "step": src.step,
-                    "model_sha256": file_sha256(src.path / "model.safetensors")},
+            source={"checkpoint": str(src.path), "step": src.step, "weights": src.weights,
+                    "model_sha256": file_sha256(src.weights_path)},
             files={f: {"sha256": file_sha256(tmp / f), "bytes": (tmp / f).stat().st_size}
                    for f in (MODEL_FILE, CONFIG_FILE, NORM_FILE)},
             tensors={k: {"shape": list(t.shape), "dtype": dtype_name(t.dtype), "sha256": tensor_sha256(t),
@@ -130,7 +140,7 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, device: str | 
     counts = count_table({k: t.numel() for k, t in src.tensors.items()}, cls.classes)
     logger.info("exported %s -> %s: %d tensors retained, %d removed", src.path, out, len(retained),
                 len(cls.classes) - len(retained))
-    return ExportResult(out, trace, cls, counts)
+    return ExportResult(out, trace, cls, counts, src.weights)
 
 
 def _replay(folder: Path, trace: ReachabilityTrace, probes, device, build_inference) -> None:

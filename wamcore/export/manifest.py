@@ -60,6 +60,9 @@ class FileEntry(StrictModel):
 class SourceEntry(StrictModel):
     checkpoint: str
     step: int
+    #: the checkpoint's weights the export was made from: raw (model.safetensors) or ema (ema.safetensors)
+    weights: Literal["raw", "ema"] = "raw"
+    #: SHA-256 of that file
     model_sha256: str
 
 

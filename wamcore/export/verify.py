@@ -74,11 +74,11 @@ def verify_export(checkpoint: str | Path, export: str | Path, *, device: str | t
     bad = report.problems
     export = Path(export)
     manifest = read_manifest(export)  # unreadable manifest: nothing to verify against
-    src = load_source(checkpoint, device=device, build=build_source)
+    src = load_source(checkpoint, device=device, build=build_source, weights=manifest.source.weights)
     model_path = export / MODEL_FILE
-    if file_sha256(src.path / "model.safetensors") != manifest.source.model_sha256:
+    if file_sha256(src.weights_path) != manifest.source.model_sha256:
         bad.append(f"{export / MANIFEST_FILE}: source.model_sha256 is not the SHA-256 of "
-                   f"{src.path / 'model.safetensors'} (export of another checkpoint)")
+                   f"{src.weights_path} (export of another checkpoint)")
     try:
         exported = read_safetensors(model_path)
     except ExportError as exc:

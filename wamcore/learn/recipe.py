@@ -12,7 +12,9 @@ Steps (each resumes: rerunning with the same ``--out`` continues where it stoppe
 5. ``baseline``: open-loop replay of the demonstrations (nearest placement, and the first one),
    on the same keys, for ``wamcore compare`` (without cameras: replay reads no image, and
    rendering changes no simulated outcome);
-6. ``plot``: success against training steps (``success_vs_steps.png`` and ``.json``) from the
+6. ``own``: closed loop from the recording's own training placements (rung 2 of the ladder:
+   can the policy reproduce what it was trained on?), the last checkpoint, into ``eval/own_<arm>``;
+7. ``plot``: success against training steps (``success_vs_steps.png`` and ``.json``) from the
    evaluated checkpoints.
 
 ``--ablate-subgoal`` trains the same recipe with ``condition_on_subgoal: false`` into its own
@@ -31,7 +33,9 @@ from pydantic import Field, PositiveInt
 from wamcore.io import atomic_write_json
 from wamcore.specs import StrictModel
 
-STEPS = ("record", "check", "stage1", "stage2", "eval", "baseline", "plot")
+STEPS = ("record", "check", "stage1", "stage2", "eval", "own", "baseline", "plot")
+#: what a run without ``--steps`` does: every step but ``own`` (rung 2 is asked for by name)
+DEFAULT_STEPS = tuple(s for s in STEPS if s != "own")
 
 
 class RecipeSize(StrictModel):
@@ -42,6 +46,17 @@ class RecipeSize(StrictModel):
     placement_seed: int = Field(default=1000, ge=1000)
     #: objects that only jitter around their official spot (the rest roam the floor area)
     anchored: tuple[str, ...] = ("basket_1",)
+    #: each object's yaw is its official one plus a draw from [-yaw_range, yaw_range] (radians;
+    #: 0: every object keeps its official yaw)
+    yaw_range: float = Field(default=0.5235987755982988, ge=0.0, le=3.141592653589793)
+    #: how far an anchored object moves from its official spot, in x and y (metres)
+    jitter: float = Field(default=0.05, ge=0.0)
+    #: noise injection while recording (recovery data): Gaussian spread added to every executed
+    #: action, per dimension; the recorded action stays the scripted policy's clean one (None: off)
+    record_noise: tuple[float, ...] | None = None
+    #: actions the scripted policy's chunk runs before it replans while recording (None: the eval
+    #: spec's 8); 1 labels every noisy state with the scripted policy's answer to that state
+    record_actions_per_chunk: PositiveInt | None = None
     image_size: PositiveInt = 64
     render_size: PositiveInt = 128
     #: how recorded frames are stored: "image" is lossless (training sees what evaluation feeds)
@@ -83,11 +98,26 @@ def record_spec(size: RecipeSize):
     from wamcore.eval.placements import PlacementSpec
     from wamcore.eval.spec import EvalSpec, SuiteSpec, upstream_max_steps
 
+    extra = {} if size.record_actions_per_chunk is None else {"actions_per_chunk": size.record_actions_per_chunk}
     return EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=size.tasks,
                                       max_steps=upstream_max_steps("libero_object")),),
-                    trials_per_task=size.demos_per_task, render_size=size.render_size,
+                    trials_per_task=size.demos_per_task, render_size=size.render_size, **extra,
                     policy_image_size=size.image_size, hard_reset=False,
-                    placements=PlacementSpec(seed=size.placement_seed, anchored=size.anchored))
+                    placements=PlacementSpec(seed=size.placement_seed, anchored=size.anchored,
+                                             yaw_range=size.yaw_range, jitter=size.jitter))
+
+
+def own_spec(size: RecipeSize):
+    """The recording's spec with cameras on, over its training placements (trial k = demonstration
+    k; the held-out last ``val_episodes`` are left out): rung 2 of the ladder. One task only."""
+    if len(size.tasks) != 1:
+        raise ValueError(f"tasks={list(size.tasks)}: the own-placements step evaluates one task")
+    trials = size.demos_per_task - size.val_episodes
+    if trials < 1:
+        raise ValueError(f"demos_per_task={size.demos_per_task} with val_episodes={size.val_episodes} "
+                         "leaves no training placement to evaluate")
+    return record_spec(size).model_copy(update={"trials_per_task": trials, "render_cameras": True,
+                                                "actions_per_chunk": eval_spec(size).actions_per_chunk})
 
 
 def eval_spec(size: RecipeSize):
@@ -144,7 +174,7 @@ def load_size(ref: str) -> RecipeSize:
 
 
 def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str = "qwen3vl",
-               steps: tuple[str, ...] = STEPS, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
+               steps: tuple[str, ...] = DEFAULT_STEPS, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
                progress: bool = True, stage2_stop_at: int | None = None,
                overrides: list[str] | None = None) -> dict[str, Any]:
     """Run the named recipe steps in order (each resumes); returns what each step reported.
@@ -185,7 +215,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     if "record" in steps:
         timed("record", lambda: {k: v for k, v in record_dataset(
             make_scripted_policy(), record_spec(cfg), out / "dataset", workers=cfg.sim_workers,
-            options=RecordOptions(camera_dtype=cfg.camera_dtype),
+            options=RecordOptions(camera_dtype=cfg.camera_dtype, action_noise=cfg.record_noise),
             progress=progress, mujoco_gl=mujoco_gl).items() if k != "eval"})
     if "check" in steps:
         from wamcore.eval.heldout import check_heldout
@@ -236,6 +266,20 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             return rows
 
         timed(f"eval_{tag}", evaluate)
+    if "own" in steps:
+        from wamcore.policy.runtime import load_policy
+
+        def own():
+            found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
+            if not found:
+                raise RuntimeError(f"{run.stage2.output_dir}: no stage-2 checkpoint to evaluate")
+            step = max(found)
+            summary = run_eval(load_policy(found[step]), own_spec(cfg), out / "eval" / f"own_{tag}" / f"step-{step:08d}",
+                               workers=cfg.sim_workers, video=True, video_fps=cfg.video_fps, progress=progress,
+                               mujoco_gl=mujoco_gl, policy_info={"policy": str(found[step]), "name": run.policy.name})
+            return {step: summary["pooled"]}
+
+        timed(f"own_{tag}", own)
     if "baseline" in steps:
         from wamcore.eval.policies import ReplayPolicy
 

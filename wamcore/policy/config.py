@@ -59,6 +59,17 @@ class Stage2LossSpec(StrictModel):
     #: L_flow does not train the mapper and decoder (only L_subgoal and L_distill do)
     detach_subgoal_conditioning: bool = True
     num_noise_samples: PositiveInt = 2
+    #: one weight per action dimension in L_flow (None: all 1). Normalised actions give a
+    #: near-constant dimension (a yaw the demonstrator never turns) the same weight as the
+    #: translation; these scale each dimension's squared error, divided by their mean
+    action_weights: tuple[float, ...] | None = None
+
+    @model_validator(mode="after")
+    def _weights(self) -> "Stage2LossSpec":
+        w = self.action_weights
+        if w is not None and (any(not (x >= 0) for x in w) or not sum(w) > 0):
+            raise ValueError(f"loss.action_weights={list(w)}: expected non-negative weights, not all 0")
+        return self
 
     @model_validator(mode="before")
     @classmethod
@@ -165,6 +176,9 @@ class PolicyConfig(StrictModel):
         for a, va, b, vb in checks:
             if va != vb:
                 raise ValueError(f"{a}={va} contradicts {b}={vb}")
+        w = self.loss.action_weights
+        if w is not None and len(w) != self.action.action_dim:
+            raise ValueError(f"loss.action_weights has {len(w)} weights, action.action_dim is {self.action.action_dim}")
         if "main" not in self.views:
             raise ValueError(f"views must map the 'main' view to a dataset camera key, got {sorted(self.views)}")
         if self.observation is not None:

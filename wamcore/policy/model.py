@@ -203,7 +203,8 @@ class WorldActionPolicy(nn.Module):
         visual = self.expert_visual(h_t, cond)
         flow = self.expert.loss(batch.actions, batch.action_mask, out.flow_states.float(), visual,
                                 self._state(batch.state), num_noise_samples=cfg.num_noise_samples,
-                                generator=generator, noise=noise, time=time)
+                                generator=generator, noise=noise, time=time,
+                                dim_weights=None if cfg.action_weights is None else torch.tensor(cfg.action_weights))
         total = flow + cfg.lambda_subgoal * subgoal + cfg.lambda_distill * distill
         return {"loss": total, "flow": flow, "subgoal": subgoal, "distill": distill}
 

@@ -59,6 +59,8 @@ class LearnedPolicy:
         self.normalizer = normalizer
         self.device = torch.device(device)
         self.seed, self.fast, self.source = seed, fast, source
+        #: episode id -> (step its last chunk began at, that chunk as returned), for chunk_ensemble
+        self._last: dict[str, tuple[int, np.ndarray]] = {}
         self.observation = observation_of(policy.config, policy.adapter.supported_views)
         obs = self.observation
         missing = [k for k in obs.normalization_keys if k not in normalizer.stats]
@@ -78,10 +80,31 @@ class LearnedPolicy:
                 "state_dim": a.state_dim, "control_rate_hz": a.control_rate_hz, "views": sorted(self.observation.views),
                 "image_hw": {v: list(hw) for v, hw in self.observation.image_hw.items()},
                 "backbone": self.config.backbone.adapter, "normalization": self.normalizer.mode,
+                "inference": {f: getattr(self.config.expert, f) for f in INFERENCE_FIELDS},
                 "source": self.source}
 
     def reset(self, episode_ids: list[str]) -> None:
-        """Stateless: each chunk depends on the observation and (episode, step) noise only."""
+        """Forget these episodes' last chunks (kept only when expert.chunk_ensemble > 0; without
+        it each chunk depends on the observation and (episode, step) noise only)."""
+        for e in episode_ids:
+            self._last.pop(e, None)
+
+    def ensemble(self, episode_ids: list[str], steps, chunks: np.ndarray) -> np.ndarray:
+        """Blend each new chunk with the part of the episode's previous chunk that covers the
+        same steps (expert.chunk_ensemble = w): out[k] = (1 - w) new[k] + w previous[s - s0 + k]."""
+        w = self.config.expert.chunk_ensemble
+        if w == 0:
+            return chunks
+        out = chunks.copy()
+        for i, (e, s) in enumerate(zip(episode_ids, steps)):
+            s = int(s)
+            prev = self._last.get(e)
+            if prev is not None and 0 < s - prev[0] < len(prev[1]):
+                old = prev[1][s - prev[0]:]
+                n = min(len(old), len(out[i]))
+                out[i, :n] = (1.0 - w) * out[i, :n] + w * old[:n]
+            self._last[e] = (s, out[i].copy())
+        return out
 
     def canonical(self, obs: ObservationBatch) -> CanonicalBatch:
         """Exactly the views training fed, at the size it fed them (the observation contract);
@@ -116,19 +139,35 @@ class LearnedPolicy:
                              for eid, st in zip(obs.episode_ids, obs.steps)]).to(self.device)
         actions = self.policy.predict(self.canonical(obs), state, noise=noise, fast=self.fast)
         out = self.normalizer.unnormalize(a.action_key, actions.float().cpu().numpy())
-        return np.asarray(out, dtype=np.float32)
+        return self.ensemble(list(obs.episode_ids), obs.steps, np.asarray(out, dtype=np.float32))
+
+
+#: expert fields that change only how chunks are sampled, not what was trained
+INFERENCE_FIELDS = ("sample_temperature", "chunk_ensemble", "num_integration_steps")
+
+
+def with_inference(config: PolicyConfig, inference: dict[str, float]) -> PolicyConfig:
+    """``config`` with these inference-only expert fields replaced (validated; others are an error)."""
+    from wamcore.action.spec import FlowExpertSpec
+
+    bad = sorted(set(inference) - set(INFERENCE_FIELDS))
+    if bad:
+        raise ValueError(f"inference fields {bad}: only {list(INFERENCE_FIELDS)} change at inference")
+    expert = FlowExpertSpec.model_validate({**config.expert.model_dump(), **inference})
+    return config.model_copy(update={"expert": expert})
 
 
 def load_training_policy(path: str | Path, device: str | torch.device = "cpu",
-                         prepare=None) -> tuple[WorldActionPolicy, Normalizer]:
+                         prepare=None, weights: str = "auto") -> tuple[WorldActionPolicy, Normalizer]:
     """The full (training) policy from a stage-2 checkpoint folder, loaded strictly; built
-    without pretrained weights (the checkpoint supplies every tensor), then ``prepare(config)``."""
+    without pretrained weights (the checkpoint supplies every tensor), then ``prepare(config)``.
+    ``weights``: ``auto`` (the moving average where the run kept one), ``raw`` or ``ema``."""
     from wamcore.policy.config import with_supplied_weights
 
     ckpt = open_checkpoint(path, kind="stage2")
     config = with_supplied_weights(PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json")))
     policy = WorldActionPolicy(prepare(config) if prepare else config)
-    load_into(policy, ckpt.weights(), ckpt.path / "model.safetensors")
+    load_into(policy, ckpt.weights(weights), ckpt.weights_file(weights))
     norm = ckpt.normalization()
     if norm is None:
         raise CheckpointError(f"{ckpt.path / 'normalization.json'}: missing")
@@ -138,9 +177,13 @@ def load_training_policy(path: str | Path, device: str | torch.device = "cpu",
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int = 0, fast: bool = True,
-                prepare=None) -> LearnedPolicy:
+                prepare=None, weights: str = "auto", inference: dict[str, float] | None = None) -> LearnedPolicy:
     """A policy for evaluation from a stage-2 checkpoint or a deploy export folder (``prepare``:
-    a config hook, see :func:`wamcore.export.loader.load_export`)."""
+    a config hook, see :func:`wamcore.export.loader.load_export`). ``weights`` (checkpoints
+    only; an export holds the weights it was made from): ``auto`` takes the moving average
+    where the run kept one (``train.ema``), ``raw`` the trained weights, ``ema`` the average
+    or an error. ``inference``: inference-only fields of the expert to use instead of the saved
+    ones (INFERENCE_FIELDS: ``sample_temperature``, ``chunk_ensemble``, ``num_integration_steps``)."""
     path = Path(path)
     if torch.device(device).type == "cpu":
         from wamcore.train.allocator import keep_freed_memory
@@ -152,7 +195,11 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int 
         policy, normalizer = load_export(path, device=device, prepare=prepare)
         kind = "deploy export"
     else:
-        policy, normalizer = load_training_policy(path, device=device, prepare=prepare)
-        kind = "stage-2 checkpoint"
+        policy, normalizer = load_training_policy(path, device=device, prepare=prepare, weights=weights)
+        kind = "stage-2 checkpoint (" + open_checkpoint(path).resolve_weights(weights) + " weights)"
+    if inference:
+        # the config (chunk_ensemble, read here) and the expert's own spec (its sampler reads it)
+        policy.config = with_inference(policy.config, inference)
+        policy.expert.spec = policy.config.expert
     logger.info("loaded the %s %s (backbone %s) on %s", kind, path, policy.config.backbone.adapter, device)
     return LearnedPolicy(policy, normalizer, device=device, seed=seed, fast=fast, source=str(path))

@@ -8,6 +8,9 @@
     optimizer.safetensors  AdamW moments, keyed by parameter name, and the fp32 master weights
                            of bf16/fp16 parameters (for exact resume)
     optimizer.json         param groups and step counters
+    ema.safetensors        with train.ema: the whole state dict with every trainable tensor
+                           replaced by its moving average (ema_masters.safetensors: the fp32
+                           averages of low-precision parameters, for exact resume)
 
 Nothing is unpickled: loading reads safetensors and JSON only.
 """
@@ -29,6 +32,12 @@ from wamcore.io import atomic_folder, atomic_write_json, library_versions
 
 FORMAT = "wamcore-checkpoint"
 FORMAT_VERSION = 1
+MODEL_FILE = "model.safetensors"
+EMA_FILE = "ema.safetensors"
+EMA_MASTERS_FILE = "ema_masters.safetensors"
+#: which weights a loader takes: "auto" is the EMA where the checkpoint has one (the run asked for
+#: it with train.ema), else the raw weights
+WEIGHTS = ("auto", "raw", "ema")
 
 
 class CheckpointError(WamcoreError, ValueError):
@@ -52,8 +61,27 @@ class Checkpoint:
     def policy_config(self) -> dict:
         return self.meta["policy"]
 
-    def weights(self) -> dict[str, torch.Tensor]:
-        return read_tensors(self.path / "model.safetensors")
+    @property
+    def has_ema(self) -> bool:
+        return (self.path / EMA_FILE).is_file()
+
+    def resolve_weights(self, which: str = "raw") -> str:
+        """``raw`` or ``ema`` for ``which`` in WEIGHTS; asking for an EMA the checkpoint lacks is an error."""
+        if which not in WEIGHTS:
+            raise CheckpointError(f"weights={which!r}: expected one of {list(WEIGHTS)}")
+        if which == "auto":
+            return "ema" if self.has_ema else "raw"
+        if which == "ema" and not self.has_ema:
+            raise CheckpointError(f"{self.path / EMA_FILE}: missing; this checkpoint keeps no moving average "
+                                  "(train it with train.ema.decay set, or load weights='raw')")
+        return which
+
+    def weights_file(self, which: str = "raw") -> Path:
+        return self.path / (EMA_FILE if self.resolve_weights(which) == "ema" else MODEL_FILE)
+
+    def weights(self, which: str = "raw") -> dict[str, torch.Tensor]:
+        """The state dict: ``raw`` the trained weights, ``ema`` their moving average, ``auto`` see WEIGHTS."""
+        return read_tensors(self.weights_file(which))
 
     def normalization(self) -> dict | None:
         p = self.path / "normalization.json"
@@ -105,10 +133,18 @@ def optimizer_tensors(optimizer: torch.optim.Optimizer, names: dict[int, str],
 def save_checkpoint(folder: str | Path, *, kind: str, step: int, model: nn.Module, configs: dict[str, Any],
                     normalization: dict | None = None, optimizer: torch.optim.Optimizer | None = None,
                     param_names: dict[int, str] | None = None, extra: dict | None = None,
-                    masters: dict[str, torch.Tensor] | None = None) -> Path:
+                    masters: dict[str, torch.Tensor] | None = None,
+                    ema_state: dict[str, torch.Tensor] | None = None,
+                    ema_masters: dict[str, torch.Tensor] | None = None) -> Path:
+    """``ema_state``: the whole state dict with averaged trainable tensors (written as
+    ``ema.safetensors``); ``ema_masters``: fp32 averages of low-precision parameters."""
     folder = Path(folder)
     with atomic_folder(folder, overwrite=True) as tmp:
-        save_file(unshared_state(model.state_dict()), str(tmp / "model.safetensors"))
+        save_file(unshared_state(model.state_dict()), str(tmp / MODEL_FILE))
+        if ema_state is not None:
+            save_file(unshared_state(ema_state), str(tmp / EMA_FILE))
+        if ema_masters:
+            save_file({k: v.detach().cpu().contiguous() for k, v in ema_masters.items()}, str(tmp / EMA_MASTERS_FILE))
         meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind, "step": step, **configs,
                 "versions": library_versions(), **(extra or {})}
         atomic_write_json(tmp / "config.json", meta)

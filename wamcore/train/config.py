@@ -78,6 +78,21 @@ class AugmentSpec(StrictModel):
         return self.random_shift > 0 or self.color_jitter > 0
 
 
+class EmaSpec(StrictModel):
+    """An exponential moving average of the trainable weights, saved in every checkpoint
+    (``ema.safetensors``) and used by evaluation, serving and export where the checkpoint has
+    one (their ``weights`` option: ``auto``, ``raw`` or ``ema``)."""
+
+    #: None: off; else the per-step decay, in (0, 1) (0.999: an average over about 1,000 steps)
+    decay: float | None = Field(default=None, gt=0.0, lt=1.0)
+    #: decay of update n is min(decay, (1 + n) / (10 + n)): the random initial weights fade fast
+    warmup: bool = True
+
+    @property
+    def enabled(self) -> bool:
+        return self.decay is not None
+
+
 #: where training metrics go; JSONL (metrics.jsonl) is always written and stays the source of truth
 LOG_TARGETS = ("jsonl", "tensorboard", "wandb")
 
@@ -117,6 +132,7 @@ class TrainSpec(StrictModel):
     allow_config_change: bool = False
     health: HealthSpec = HealthSpec()
     augment: AugmentSpec = AugmentSpec()
+    ema: EmaSpec = EmaSpec()
     #: experiment tracking besides metrics.jsonl: any of jsonl, tensorboard, wandb (pip install 'wamcore[tracking]')
     log: tuple[Literal["jsonl", "tensorboard", "wandb"], ...] = ("jsonl",)
     tracker: TrackerSpec = TrackerSpec()

@@ -27,8 +27,10 @@ from wamcore.data.windows import collate
 from wamcore.io import append_jsonl, atomic_write_json, atomic_write_text, library_versions
 from wamcore.policy.config import RENAMED_LOSS_KEYS, ConfigError
 from wamcore.train import distributed as D
-from wamcore.train.checkpoint import load_into, load_optimizer, open_checkpoint, save_checkpoint
+from wamcore.train.checkpoint import (EMA_FILE, EMA_MASTERS_FILE, load_into, load_optimizer, open_checkpoint,
+                                      save_checkpoint)
 from wamcore.train.config import RunConfig, TrainSpec
+from wamcore.train.ema import WeightAverage
 from wamcore.train.precision import MasterWeights
 from wamcore.train.tracking import RESUME_FREE_FIELDS, open_tracker
 
@@ -278,6 +280,17 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         for g, hyper in zip(opt.param_groups, fresh):
             g.update(hyper)
         masters.load(saved_masters, str(existing[-1] / "optimizer.safetensors"))
+    ema = None
+    if spec.ema.enabled:
+        params = {names[id(p)]: p for g in groups for p in g["params"]}
+        ema = WeightAverage(params, spec.ema.decay, spec.ema.warmup, sources=masters.by_name)
+        if existing:
+            side = existing[-1] / EMA_MASTERS_FILE
+            if (existing[-1] / EMA_FILE).is_file():
+                ema.load(side if side.is_file() else existing[-1] / EMA_FILE)
+            else:  # the average was switched on at this resume (an allowed config change)
+                logger.warning("%s: no %s; the moving average starts from the weights at step %d",
+                               existing[-1], EMA_FILE, start)
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         if changes:  # allowed explicitly: recorded with the run
@@ -318,6 +331,8 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         opt.step()
         opt.zero_grad(set_to_none=True)
         masters.masters_to_model()
+        if ema is not None:
+            ema.update(step)
         done = step + 1
         row = {k: D.mean_across_ranks(float(v.detach()), info) for k, v in losses.items()}
         row.update(step=done, grad_norm=float(grad_norm), lr=opt.param_groups[0]["lr"],
@@ -334,7 +349,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         if done % spec.checkpoint_every == 0 or done == spec.steps:
             collapsed = None
             if info.is_main:
-                _save(configs, runner, model, opt, index_names, done, run_dir, spec, masters)
+                _save(configs, runner, model, opt, index_names, done, run_dir, spec, masters, ema)
                 collapsed = _health(runner, model, done, run_dir, spec)
             D.barrier(info)
             if collapsed is not None:
@@ -402,11 +417,17 @@ def _configs(run: RunConfig, runner: StageRunner, spec: TrainSpec) -> dict:
 
 
 def _save(configs: dict, runner: StageRunner, model: nn.Module, opt, names, step: int, run_dir: Path,
-          spec: TrainSpec, masters: MasterWeights) -> Path:
+          spec: TrainSpec, masters: MasterWeights, ema: WeightAverage | None = None) -> Path:
     path = run_dir / "checkpoints" / f"step-{step:08d}"
+    ema_state = ema_masters = None
+    if ema is not None:
+        with ema.swapped_in():
+            ema_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        ema_masters = {n: a for n, a in ema.average.items() if ema.params[n].dtype != torch.float32}
     save_checkpoint(path, kind=runner.kind, step=step, model=model, configs=configs,
                     normalization=runner.normalization(model), optimizer=opt, param_names=names,
-                    extra={"run_fingerprint": run_fingerprint(configs)}, masters=masters.by_name)
+                    extra={"run_fingerprint": run_fingerprint(configs)}, masters=masters.by_name,
+                    ema_state=ema_state, ema_masters=ema_masters)
     logger.debug("%s: saved %s", runner.kind, path)
     for old in checkpoints(run_dir)[: -spec.keep_checkpoints]:
         logger.debug("%s: removing %s (keep_checkpoints=%d)", runner.kind, old, spec.keep_checkpoints)
