@@ -105,3 +105,32 @@ def test_core_width_differs_from_backbone_width_through_a_projection():
     assert p.adapter.alignment.projection == "linear" and p.adapter.core_width == 48
     out = p.predict(_obs(1, wrist=False), torch.zeros(1, 8), noise=torch.zeros(1, 8, 7))
     assert out.shape == (1, 8, 7) and np.isfinite(out.numpy()).all()
+
+
+def test_expert_views_feed_the_wrist_features_to_the_expert():
+    """expert_views=("wrist",): the expert reads [h_t, h_hat, h_wrist] (3 frames of K tokens), the
+    third the frozen encoder's features of the wrist image, at inference and in the loss."""
+    cfg = tiny_policy_config("qwen35", expert_views=("wrist",))
+    assert cfg.expert.visual_frames == 3 and tiny_policy_config("qwen35").expert.visual_frames == 2
+    torch.manual_seed(0)
+    pol = WorldActionPolicy(cfg).eval()
+    obs, state = _obs(), torch.zeros(2, 8)
+    seen = []
+    hook = pol.expert.register_forward_pre_hook(lambda m, args: seen.append(args[3]))
+    try:
+        pol.integrate_recompute_all(obs, state, noise=torch.zeros(2, 8, 7), steps=1)
+    finally:
+        hook.remove()
+    k = cfg.expert.num_visual_tokens
+    assert seen[0].shape == (2, 3 * k, cfg.expert.feature_dim)
+    torch.testing.assert_close(seen[0][:, 2 * k:], pol.encoder(obs.images["wrist"]))
+    # the fast path and the recompute-everything reference give the same chunk
+    torch.testing.assert_close(pol.predict(obs, state, noise=torch.zeros(2, 8, 7)),
+                               pol.integrate_recompute_all(obs, state, noise=torch.zeros(2, 8, 7)),
+                               rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match=r"expert reads the view\(s\) \['wrist'\]"):
+        pol.predict(_obs(wrist=False), state, noise=torch.zeros(2, 8, 7))
+    with pytest.raises(ValueError, match="expert_views"):
+        tiny_policy_config("qwen35", expert_views=("main",))
+    with pytest.raises(ValueError, match="expert_views"):
+        tiny_policy_config("qwen35", expert_views=("side",))

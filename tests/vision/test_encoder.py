@@ -111,3 +111,16 @@ def test_attention_implementations_agree_and_bf16():
     assert bf16.model.dtype == torch.bfloat16
     out = bf16(images)
     assert out.dtype == torch.float32 and (out - sdpa(images)).abs().max() < 0.1
+
+
+def test_preset_patch_size_keeps_the_tokens_at_twice_the_resolution():
+    coarse = FrozenDINOv3(VisionEncoderSpec(preset="tiny", image_size=24))
+    fine = FrozenDINOv3(VisionEncoderSpec(preset="tiny", image_size=48, preset_patch_size=4))
+    assert coarse.num_tokens == fine.num_tokens == 144
+    assert fine.model.config.patch_size == 4 and fine.image_size == 48
+    assert encoder_fingerprint(coarse) != encoder_fingerprint(fine)
+    assert fine(_images(h=48, w=48)).shape == (2, 144, 32)
+    with pytest.raises(ValueError, match="preset_patch_size only applies to a preset"):
+        VisionEncoderSpec(model="facebook/dinov3-vits16-pretrain-lvd1689m", preset_patch_size=4)
+    with pytest.raises(SpecError, match="not divisible by the patch size 4"):
+        FrozenDINOv3(VisionEncoderSpec(preset="tiny", image_size=30, preset_patch_size=4))

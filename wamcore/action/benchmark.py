@@ -41,7 +41,7 @@ def time_expert_chunk(
     model = FlowDiTExpert(spec).to(dev).eval()
     g = torch.Generator(device=dev).manual_seed(seed)
     ctx = torch.randn(batch, num_context, spec.backbone_width, generator=g, device=dev)
-    vis = torch.randn(batch, 2 * spec.num_visual_tokens, spec.feature_dim, generator=g, device=dev)
+    vis = torch.randn(batch, spec.visual_frames * spec.num_visual_tokens, spec.feature_dim, generator=g, device=dev)
     state = torch.randn(batch, spec.state_dim, generator=g, device=dev) if spec.state_dim else None
     noise = torch.randn(batch, spec.horizon, spec.action_dim, generator=g, device=dev)
     with torch.no_grad():  # move the zero-initialised layers so the output depends on every path

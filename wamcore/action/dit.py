@@ -86,7 +86,8 @@ class FlowDiTExpert(nn.Module):
         self.context_in = nn.Linear(spec.backbone_width, d)
         self.visual_in = nn.Linear(spec.feature_dim, d)
         self.visual_pos = nn.Parameter(torch.randn(1, spec.num_visual_tokens, d) * 0.02)
-        self.frame_embed = nn.Parameter(torch.randn(2, d) * 0.02)  # [current h_t, predicted h_hat]
+        # [current h_t, predicted h_hat, then h_t of each extra view]
+        self.frame_embed = nn.Parameter(torch.randn(spec.visual_frames, d) * 0.02)
         self.stream_embed = nn.Parameter(torch.randn(2, d) * 0.02)  # [context, visual]
         self.context_norm = nn.LayerNorm(d)
         self.visual_norm = nn.LayerNorm(d)
@@ -109,11 +110,12 @@ class FlowDiTExpert(nn.Module):
                 f"context must have shape (B, Nc, {s.backbone_width}) (expert.backbone_width), got {tuple(context.shape)}"
             )
         b = context.shape[0]
-        want = (b, 2 * s.num_visual_tokens, s.feature_dim)
+        want = (b, s.visual_frames * s.num_visual_tokens, s.feature_dim)
         if tuple(visual.shape) != want:
             raise ValueError(
-                f"visual must be [h_t, h_hat] concatenated along tokens, shape {want} "
-                f"(2 x expert.num_visual_tokens, expert.feature_dim), got {tuple(visual.shape)}"
+                f"visual must be [h_t, h_hat{', extra views' if s.visual_frames > 2 else ''}] concatenated along "
+                f"tokens, shape {want} ({s.visual_frames} x expert.num_visual_tokens, expert.feature_dim), "
+                f"got {tuple(visual.shape)}"
             )
         if s.state_dim > 0:
             if state is None or tuple(state.shape) != (b, s.state_dim):
@@ -137,8 +139,9 @@ class FlowDiTExpert(nn.Module):
         k = s.num_visual_tokens
         dt = self.context_in.weight.dtype
         ctx = self.context_norm(self.context_in(context.to(dt)) + self.stream_embed[0])
-        frames = self.frame_embed.repeat_interleave(k, dim=0).unsqueeze(0)  # (1, 2K, d)
-        vis = self.visual_in(visual.to(dt)) + self.visual_pos.repeat(1, 2, 1) + frames + self.stream_embed[1]
+        frames = self.frame_embed.repeat_interleave(k, dim=0).unsqueeze(0)  # (1, F K, d)
+        vis = (self.visual_in(visual.to(dt)) + self.visual_pos.repeat(1, s.visual_frames, 1) + frames
+               + self.stream_embed[1])
         vis = self.visual_norm(vis)
         both = torch.cat([ctx, vis], dim=1)
         both_mask = None

@@ -31,7 +31,7 @@ def expert_chunk_flops(
     modulations, the per-step action-token path, and their total."""
     steps = steps or spec.num_integration_steps
     d, b = spec.hidden, batch
-    m_ctx, m_vis = num_context, 2 * spec.num_visual_tokens
+    m_ctx, m_vis = num_context, spec.visual_frames * spec.num_visual_tokens
     n_tok = spec.horizon + (1 if spec.state_dim > 0 else 0)
 
     cond = _linear(b * m_ctx, spec.backbone_width, d) + _linear(b * m_vis, spec.feature_dim, d)

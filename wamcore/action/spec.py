@@ -41,6 +41,9 @@ class FlowExpertSpec(StrictModel):
     #: episode's previous chunk also covered become (1 - w) new + w previous (the previous one
     #: itself blended): w = 0 is off, larger w smooths more and reacts later
     chunk_ensemble: float = Field(default=0.0, ge=0.0, lt=1.0)
+    #: visual frames the expert reads, K tokens each: [h_t, h_hat] (2), then h_t of each of the
+    #: policy's expert_views (derived from the policy config)
+    visual_frames: int = Field(default=2, ge=2)
     noise_at: Literal["t0", "t1"] = "t0"
     time_sampling: Literal["uniform", "beta"] = "uniform"
     time_beta_alpha: PositiveFloat = 1.5

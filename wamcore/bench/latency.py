@@ -213,9 +213,10 @@ def timed_chunk(policy, obs, state, noise, device: torch.device, naive_first: bo
         z_hat = run("mapper_decoder", lambda: policy.mapper(out.latent_action_states.float()))
         h_t = run("dinov3", lambda: policy.encoder(obs.images[MAIN_VIEW]))
         h_hat = run("mapper_decoder", lambda: policy.world.decoder(h_t, z_hat))
+        extra = run("dinov3", lambda: policy.extra_visual(obs)) if policy.config.expert_views else None
         for fast in ((False, True) if naive_first else (True, False)):
             name = "flow_fast" if fast else "flow_naive"
-            actions[name] = run(name, lambda: policy.integrate(out, h_t, h_hat, state, noise, fast=fast))
+            actions[name] = run(name, lambda: policy.integrate(out, h_t, h_hat, state, noise, fast=fast, extra=extra))
         if recompute_all:
             actions[RECOMPUTE_STAGE] = run(RECOMPUTE_STAGE, lambda: policy.integrate_recompute_all(obs, state, noise))
     shared = times["backbone"] + times["mapper_decoder"] + times["dinov3"]

@@ -127,6 +127,9 @@ class PolicyConfig(StrictModel):
     #: the subgoal ablation when false: the expert reads [h_t, 0] instead of [h_t, h_hat] (same
     #: parameters and training otherwise), so no predicted subgoal reaches the actions
     condition_on_subgoal: bool = True
+    #: views (besides main) whose h_t the expert reads directly, after [h_t, h_hat]: ("wrist",)
+    #: lets the descend-and-grasp decision see the object from the gripper
+    expert_views: tuple[str, ...] = ()
     #: view name of the adapter -> dataset camera key
     views: dict[str, str] = Field(
         default_factory=lambda: {"main": "observation.images.image", "wrist": "observation.images.wrist_image"}
@@ -152,6 +155,7 @@ class PolicyConfig(StrictModel):
             "horizon": action.get("horizon", 50),
             "state_dim": action.get("state_dim", 8),
         }
+        derived_expert["visual_frames"] = 2 + len(data.get("expert_views") or ())
         for k, v in derived_expert.items():
             expert.setdefault(k, v)
         mapper.setdefault("core_width", core)
@@ -172,6 +176,7 @@ class PolicyConfig(StrictModel):
             ("world.state_dim", self.world.state_dim, "action.state_dim", self.action.state_dim),
             ("mapper.core_width", self.mapper.core_width, "core_width", self.core_width),
             ("mapper.latent_dim", self.mapper.latent_dim, "world.latent_dim", self.world.latent_dim),
+            ("expert.visual_frames", self.expert.visual_frames, "2 + len(expert_views)", 2 + len(self.expert_views)),
         ]
         for a, va, b, vb in checks:
             if va != vb:
@@ -181,6 +186,10 @@ class PolicyConfig(StrictModel):
             raise ValueError(f"loss.action_weights has {len(w)} weights, action.action_dim is {self.action.action_dim}")
         if "main" not in self.views:
             raise ValueError(f"views must map the 'main' view to a dataset camera key, got {sorted(self.views)}")
+        bad = [v for v in self.expert_views if v == "main" or v not in self.views]
+        if bad or len(set(self.expert_views)) != len(self.expert_views):
+            raise ValueError(f"expert_views={list(self.expert_views)}: expected distinct views of {sorted(self.views)} "
+                             "other than 'main' (the expert always reads main's h_t)")
         if self.observation is not None:
             self._check_observation(self.observation)
         return self

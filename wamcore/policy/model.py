@@ -122,8 +122,8 @@ class WorldActionPolicy(nn.Module):
 
     def integrate(self, out: BackboneOutput, h_t: torch.Tensor, h_hat: torch.Tensor, state: torch.Tensor | None,
                   noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                  fast: bool = True) -> torch.Tensor:
-        visual = self.expert_visual(h_t, h_hat)
+                  fast: bool = True, extra: list[torch.Tensor] | None = None) -> torch.Tensor:
+        visual = self.expert_visual(h_t, h_hat, extra)
         return self.expert.sample(out.flow_states.float(), visual, self._state(state), noise=noise,
                                   generator=generator, fast=fast)
 
@@ -139,7 +139,8 @@ class WorldActionPolicy(nn.Module):
         def velocity(x, t, k):
             out = self.backbone_pass(obs)
             _, h_t, h_hat = self.subgoal(out, obs.images[MAIN_VIEW])
-            return self.expert(x, t, out.flow_states.float(), self.expert_visual(h_t, h_hat), self._state(state))
+            visual = self.expert_visual(h_t, h_hat, self.extra_visual(obs))
+            return self.expert(x, t, out.flow_states.float(), visual, self._state(state))
 
         return flow.euler_integrate(velocity, noise.float() * spec.sample_temperature, grid)
 
@@ -148,7 +149,7 @@ class WorldActionPolicy(nn.Module):
               generator: torch.Generator | None = None, fast: bool = True) -> ChunkTrace:
         out = self.backbone_pass(obs)
         z_hat, h_t, h_hat = self.subgoal(out, obs.images[MAIN_VIEW])
-        actions = self.integrate(out, h_t, h_hat, state, noise, generator, fast)
+        actions = self.integrate(out, h_t, h_hat, state, noise, generator, fast, self.extra_visual(obs))
         return ChunkTrace(out, z_hat, h_t, h_hat, actions)
 
     @torch.no_grad()
@@ -157,11 +158,26 @@ class WorldActionPolicy(nn.Module):
         """A normalised action chunk (B, H, d_a) from the current observation and instruction."""
         return self.trace(obs, state, noise, generator, fast).actions
 
-    def expert_visual(self, h_t: torch.Tensor, h_hat: torch.Tensor) -> torch.Tensor:
-        """The expert's visual tokens: [h_t, h_hat], or [h_t, 0] in the subgoal ablation."""
+    def extra_visual(self, obs: CanonicalBatch) -> list[torch.Tensor]:
+        """h_t of each of ``expert_views`` (the frozen encoder on that view's image)."""
+        views = self.config.expert_views
+        missing = [v for v in views if v not in obs.images]
+        if missing:
+            raise ValueError(f"the expert reads the view(s) {missing} (expert_views), the batch has {sorted(obs.images)}")
+        with torch.no_grad():
+            return [self.encoder(obs.images[v]) for v in views]
+
+    def expert_visual(self, h_t: torch.Tensor, h_hat: torch.Tensor,
+                      extra: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """The expert's visual tokens: [h_t, h_hat] (or [h_t, 0] in the subgoal ablation), then
+        the h_t of each of ``expert_views``."""
         if not self.config.condition_on_subgoal:
             h_hat = torch.zeros_like(h_t)
-        return torch.cat([h_t, h_hat], dim=1)
+        extra = list(extra or [])
+        if len(extra) != len(self.config.expert_views):
+            raise ValueError(f"expert_views={list(self.config.expert_views)} needs {len(self.config.expert_views)} "
+                             f"extra h_t, got {len(extra)}")
+        return torch.cat([h_t, h_hat, *extra], dim=1)
 
     def _state(self, state: torch.Tensor | None) -> torch.Tensor | None:
         if self.config.expert.state_dim == 0:
@@ -200,7 +216,7 @@ class WorldActionPolicy(nn.Module):
         # Detaching keeps the flow loss from shaping the subgoal: only L_subgoal and
         # L_distill train the mapper and decoder through h_hat.
         cond = h_hat.detach() if cfg.detach_subgoal_conditioning else h_hat
-        visual = self.expert_visual(h_t, cond)
+        visual = self.expert_visual(h_t, cond, self.extra_visual(batch.obs))
         flow = self.expert.loss(batch.actions, batch.action_mask, out.flow_states.float(), visual,
                                 self._state(batch.state), num_noise_samples=cfg.num_noise_samples,
                                 generator=generator, noise=noise, time=time,

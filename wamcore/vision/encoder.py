@@ -50,6 +50,9 @@ class VisionEncoderSpec(StrictModel):
     revision: str | None = None
     preset: Literal["tiny"] | None = None
     preset_hidden_size: PositiveInt | None = None
+    #: the tiny preset's patch size (default 2): 4 at 48 px sees twice the resolution of 2 at 24 px
+    #: for the same 144 tokens
+    preset_patch_size: PositiveInt | None = None
     #: "random": the architecture of ``model``'s config with random weights (benchmarks, accounting);
     #: "supplied": the same build, for a caller that loads every tensor (an export, a checkpoint)
     weights: Literal["pretrained", "random", "supplied"] = "pretrained"
@@ -66,6 +69,8 @@ class VisionEncoderSpec(StrictModel):
     @model_validator(mode="after")
     def _one_source(self) -> "VisionEncoderSpec":
         check_one_source(self, "vision")
+        if self.preset_patch_size is not None and self.preset is None:
+            raise ValueError("vision.preset_patch_size only applies to a preset")
         if self.preset_hidden_size is not None and self.preset_hidden_size % TINY_HEADS:
             raise ValueError(f"vision.preset_hidden_size must be divisible by {TINY_HEADS} heads")
         if self.image_std is not None and any(s <= 0 for s in self.image_std):
@@ -73,12 +78,12 @@ class VisionEncoderSpec(StrictModel):
         return self
 
 
-def _tiny_config(hidden_size: int, image_size: int):
+def _tiny_config(hidden_size: int, image_size: int, patch_size: int = TINY_PATCH):
     from transformers import DINOv3ViTConfig
 
     return DINOv3ViTConfig(
         image_size=image_size,
-        patch_size=TINY_PATCH,
+        patch_size=patch_size,
         hidden_size=hidden_size,
         num_hidden_layers=TINY_LAYERS,
         num_attention_heads=TINY_HEADS,
@@ -119,7 +124,7 @@ class FrozenDINOv3(nn.Module):
         dtype = _DTYPES[spec.dtype]
         if spec.preset == "tiny":
             image_size = spec.image_size or TINY_IMAGE_SIZE
-            config = _tiny_config(spec.preset_hidden_size or TINY_HIDDEN, image_size)
+            config = _tiny_config(spec.preset_hidden_size or TINY_HIDDEN, image_size, spec.preset_patch_size or TINY_PATCH)
             config._attn_implementation = spec.attn_implementation
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(spec.seed)
