@@ -647,3 +647,13 @@ def test_own_spec_is_the_recording_over_its_training_placements():
         own_spec(RecipeSize(tasks=(0, 1)))
     with pytest.raises(ValueError, match="yaw_range"):
         RecipeSize(yaw_range=4.0)
+
+
+def test_the_default_recipe_size_is_the_measured_one():
+    """--size cpu is the size results/learn/a40i ran and measured (its size.json, every field)."""
+    from pathlib import Path
+
+    from wamcore.learn.recipe import SIZES, RecipeSize
+
+    measured = Path(__file__).resolve().parents[2] / "results" / "learn" / "a40i" / "size.json"
+    assert SIZES["cpu"] == RecipeSize.model_validate(json.loads(measured.read_text()))

@@ -39,13 +39,16 @@ DEFAULT_STEPS = tuple(s for s in STEPS if s != "own")
 
 
 class RecipeSize(StrictModel):
-    """What the recipe records, trains and evaluates (the defaults are the CPU recipe)."""
+    """What the recipe records, trains and evaluates. The defaults are the CPU recipe as it was
+    run and measured (``results/learn/a40i``: 40 demonstrations, basket and soup anchored,
+    stage 1 800 x 32, stage 2 3,000 x 16): about 65 minutes on 2 cores, recording, training,
+    evaluation and baselines together."""
 
     tasks: tuple[int, ...] = (0,)
-    demos_per_task: PositiveInt = 60
+    demos_per_task: PositiveInt = 40
     placement_seed: int = Field(default=1000, ge=1000)
     #: objects that only jitter around their official spot (the rest roam the floor area)
-    anchored: tuple[str, ...] = ("basket_1",)
+    anchored: tuple[str, ...] = ("basket_1", "alphabet_soup_1")
     #: each object's yaw is its official one plus a draw from [-yaw_range, yaw_range] (radians;
     #: 0: every object keeps its official yaw)
     yaw_range: float = Field(default=0.5235987755982988, ge=0.0, le=3.141592653589793)
@@ -63,11 +66,11 @@ class RecipeSize(StrictModel):
     camera_dtype: Literal["video", "image"] = "image"
     delta: PositiveInt = 8
     val_episodes: int = 2
-    stage1_steps: PositiveInt = 3000
+    stage1_steps: PositiveInt = 800
     stage1_batch: PositiveInt = 32
-    stage2_steps: PositiveInt = 6000
+    stage2_steps: PositiveInt = 3000
     stage2_batch: PositiveInt = 16
-    lr: float = 3e-4
+    lr: float = 5e-4
     warmup_steps: int = 200
     checkpoint_every: PositiveInt = 1000
     keep_checkpoints: PositiveInt = 6

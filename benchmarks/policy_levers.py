@@ -1,0 +1,92 @@
+"""The policy lever table: each lever's closed-loop result beside its base, on paired keys.
+
+    .venv/bin/python benchmarks/policy_levers.py LEVERS.json [--out results/learn/levers]
+
+LEVERS.json lists the rows, each a results folder of ``wamcore eval`` (or of a recipe's ``eval``
+/ ``own`` step) and where its time went:
+
+    {"base": "base",
+     "rows": [{"name": "base", "what": "6 demos, ...", "eval": "runs/r2/base/eval/own_subgoal/step-00003000",
+               "timings": "runs/r2/base/timings.json", "cost": ["stage2_subgoal"]},
+              {"name": "t0", "what": "sample_temperature 0", "eval": "runs/r2/base/eval/own_t0",
+               "same_training_as": "base"}]}
+
+For every row: successes / episodes per suite, the time its training and recording cost (the
+named entries of its recipe's ``timings.json``; a row that only changes inference costs
+nothing more), and the exact McNemar test against the base row on the paired keys
+(``wamcore compare``'s). Writes ``levers.json`` and ``levers.md`` into ``--out`` and prints the
+table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from wamcore.eval.results import read_records
+from wamcore.eval.stats import compare_folders
+from wamcore.io import atomic_write_json, atomic_write_text
+
+
+def _row(row: dict, base_eval: str | None) -> dict:
+    folder = Path(row["eval"])
+    recs = read_records(folder)
+    if not recs:
+        raise SystemExit(f"{folder}: no results.jsonl rows")
+    suites: dict[str, list[int]] = {}
+    for r in recs:
+        s = suites.setdefault(r["suite"], [0, 0])
+        s[0] += bool(r["success"])
+        s[1] += 1
+    cost = None
+    if row.get("timings"):
+        t = json.loads(Path(row["timings"]).read_text())
+        missing = [k for k in row.get("cost", []) if k not in t]
+        if missing:
+            raise SystemExit(f"{row['timings']}: no timing {missing} (has {sorted(t)})")
+        cost = round(sum(t[k] for k in row.get("cost", [])), 1)
+    out = {"name": row["name"], "what": row.get("what", ""), "eval": str(folder),
+           "suites": {k: {"successes": v[0], "episodes": v[1]} for k, v in suites.items()},
+           "cost_s": cost, "same_training_as": row.get("same_training_as")}
+    if base_eval is not None and base_eval != str(folder):
+        cmp = compare_folders(base_eval, folder)["pooled"]
+        out["vs_base"] = {"only_base": cmp["b_only_a"], "only_lever": cmp["c_only_b"], "p_value": cmp["p_value"]}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("levers", type=Path)
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    spec = json.loads(args.levers.read_text())
+    rows = spec["rows"]
+    base = next((r for r in rows if r["name"] == spec.get("base")), None)
+    base_eval = str(Path(base["eval"])) if base else None
+    table = [_row(r, base_eval) for r in rows]
+    suites = sorted({s for t in table for s in t["suites"]})
+    head = ["lever", "what"] + suites + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for t in table:
+        cells = [t["name"], t["what"]]
+        for s in suites:
+            v = t["suites"].get(s)
+            cells.append(f"{v['successes']} / {v['episodes']}" if v else "")
+        cells.append(f"{t['cost_s']:,.0f}" if t["cost_s"] is not None else
+                     (f"(that of {t['same_training_as']})" if t["same_training_as"] else ""))
+        vs = t.get("vs_base")
+        cells.append(f"{vs['only_base']} / {vs['only_lever']}, p = {vs['p_value']:.3g}" if vs else "")
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    md = "\n".join(lines) + "\n"
+    print(md)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(args.out / "levers.json", {"base": spec.get("base"), "rows": table})
+        atomic_write_text(args.out / "levers.md", md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
