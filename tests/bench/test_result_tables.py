@@ -1,0 +1,54 @@
+"""benchmarks/policy_levers.py and benchmarks/peers/table.py on committed results: the counts
+are the folders' own, the tests are wamcore compare's, and unpairable folders are refused."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+A40I = ROOT / "results" / "learn" / "a40i" / "eval"
+
+
+def _load(rel: str):
+    spec = importlib.util.spec_from_file_location(Path(rel).stem, ROOT / rel)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_peers_table_counts_and_pairs_on_the_reference(tmp_path):
+    from wamcore.eval.stats import compare_folders
+
+    table = _load("benchmarks/peers/table.py")
+    rows = {"reference": "learned", "rows": [
+        {"name": "learned", "eval": str(A40I / "subgoal" / "step-00003000"), "samples_seen": 48000, "train_s": 1318},
+        {"name": "nearest", "eval": str(A40I / "replay_nearest")}]}
+    (tmp_path / "rows.json").write_text(json.dumps(rows))
+    assert table.main([str(tmp_path / "rows.json"), "--out", str(tmp_path / "out")]) == 0
+    got = json.loads((tmp_path / "out" / "peers.json").read_text())["rows"]
+    assert got[0]["suites"]["libero_object"] == {"successes": 4, "episodes": 50}
+    assert got[1]["suites"]["libero_object"] == {"successes": 6, "episodes": 50}
+    want = {s["group"]: s for s in compare_folders(rows["rows"][0]["eval"], rows["rows"][1]["eval"])["suites"]}
+    v = got[1]["vs_reference"]["libero_object"]
+    assert (v["only_reference"], v["only_this"]) == (want["libero_object"]["b_only_a"], want["libero_object"]["c_only_b"])
+    assert v["p_value"] == pytest.approx(want["libero_object"]["p_value"])
+    assert "| nearest | 6 / 50 | 0 / 50 |" in (tmp_path / "out" / "peers.md").read_text()
+    with pytest.raises(SystemExit, match="reference 'other'"):
+        table.build({**rows, "reference": "other"})
+
+
+def test_lever_table_compares_each_row_with_the_base(tmp_path):
+    levers = _load("benchmarks/policy_levers.py")
+    spec = {"base": "learned", "rows": [
+        {"name": "learned", "what": "a40i", "eval": str(A40I / "subgoal" / "step-00003000")},
+        {"name": "no subgoal", "what": "ablation", "eval": str(A40I / "no_subgoal" / "step-00003000")}]}
+    (tmp_path / "levers.json").write_text(json.dumps(spec))
+    assert levers.main([str(tmp_path / "levers.json"), "--out", str(tmp_path / "out")]) == 0
+    rows = json.loads((tmp_path / "out" / "levers.json").read_text())["rows"]
+    assert rows[1]["suites"]["libero_object"] == {"successes": 6, "episodes": 50}
+    assert (rows[1]["vs_base"]["only_base"], rows[1]["vs_base"]["only_lever"]) == (2, 4)  # results/learn/a40i
+    assert rows[1]["vs_base"]["p_value"] == pytest.approx(0.6875)
