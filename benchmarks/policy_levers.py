@@ -14,7 +14,8 @@ LEVERS.json lists the rows, each a results folder of ``wamcore eval`` (or of a r
 For every row: successes / episodes per suite, the time its training and recording cost (the
 named entries of its recipe's ``timings.json``; a row that only changes inference costs
 nothing more), and the exact McNemar test against the base row on the paired keys
-(``wamcore compare``'s). Writes ``levers.json`` and ``levers.md`` into ``--out`` and prints the
+(``wamcore compare``'s), and, where a row names one, the open-loop action error of
+``wamcore learn open-loop --json-out`` over the mean-action baseline's. Writes ``levers.json`` and ``levers.md`` into ``--out`` and prints the
 table.
 """
 
@@ -50,6 +51,9 @@ def _row(row: dict, base_eval: str | None) -> dict:
     out = {"name": row["name"], "what": row.get("what", ""), "eval": str(folder),
            "suites": {k: {"successes": v[0], "episodes": v[1]} for k, v in suites.items()},
            "cost_s": cost, "same_training_as": row.get("same_training_as")}
+    if row.get("open_loop"):  # wamcore learn open-loop --json-out: error over the mean-action baseline's
+        ol = json.loads(Path(row["open_loop"]).read_text())
+        out["open_loop_ratio"] = {k: round(v, 3) for k, v in ol["ratio"].items()}
     if base_eval is not None and base_eval != str(folder):
         cmp = compare_folders(base_eval, folder)["pooled"]
         out["vs_base"] = {"only_base": cmp["b_only_a"], "only_lever": cmp["c_only_b"], "p_value": cmp["p_value"]}
@@ -67,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     base_eval = str(Path(base["eval"])) if base else None
     table = [_row(r, base_eval) for r in rows]
     suites = sorted({s for t in table for s in t["suites"]})
-    head = ["lever", "what"] + suites + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)"]
+    head = (["lever", "what"] + suites + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
+             "open-loop error / mean-action's (translation, rotation, gripper)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
         cells = [t["name"], t["what"]]
@@ -78,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
                      (f"(that of {t['same_training_as']})" if t["same_training_as"] else ""))
         vs = t.get("vs_base")
         cells.append(f"{vs['only_base']} / {vs['only_lever']}, p = {vs['p_value']:.3g}" if vs else "")
+        ol = t.get("open_loop_ratio")
+        cells.append(f"{ol['translation']:.2f}, {ol['rotation']:.2f}, {ol['gripper']:.2f}" if ol else "")
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     md = "\n".join(lines) + "\n"
     print(md)
