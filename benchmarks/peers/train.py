@@ -156,8 +156,13 @@ def big_number(s: str) -> float:
     return float(s[:-1]) * mult[s[-1]] if s and s[-1] in mult else float(s)
 
 
-def run_lerobot(cmd: list[str], log_path: Path, env: dict) -> dict:
-    """Run lerobot-train, teeing its output into ``log_path`` with arrival times; returns timings."""
+def run_lerobot(cmd: list[str], log_path: Path, env: dict, log_freq: int | None = None,
+                batch_size: int | None = None) -> dict:
+    """Run lerobot-train, teeing its output into ``log_path`` with arrival times; returns timings.
+
+    LeRobot prints step and sample counts rounded ("1K" for 1,000 to 1,499), so with
+    ``log_freq`` the k-th logged line is step k * log_freq (it logs when step % log_freq == 0) and
+    its samples that times ``batch_size``."""
     t0 = time.monotonic()
     t_start = t_last = None
     curve = []
@@ -175,8 +180,9 @@ def run_lerobot(cmd: list[str], log_path: Path, env: dict) -> dict:
                 t_start = now
             m = STEP_RE.search(line)
             if m:
-                curve.append({"step": int(big_number(m.group(1))), "samples": int(big_number(m.group(2))),
-                              "loss": float(m.group(3)), "t_s": round(now, 3)})
+                step = (len(curve) + 1) * log_freq if log_freq else int(big_number(m.group(1)))
+                samples = step * batch_size if log_freq and batch_size else int(big_number(m.group(2)))
+                curve.append({"step": step, "samples": samples, "loss": float(m.group(3)), "t_s": round(now, 3)})
             if "Checkpoint policy after step" in line:
                 t_last = now
         rc = proc.wait()
@@ -275,7 +281,7 @@ def train(args, extra: list[str]) -> int:
         ccmd = build_cmd(args, extra, dataset, out / "calibrate", c)
         ccmd[ccmd.index(f"--log_freq={min(args.log_freq, c)}")] = "--log_freq=1"
         print(f"[peers] calibrating: {c} steps", flush=True)
-        r = run_lerobot(ccmd, out / "calibrate.log", env)
+        r = run_lerobot(ccmd, out / "calibrate.log", env, log_freq=1, batch_size=args.batch_size)
         curve = r["loss_curve"]
         if len(curve) < 3:
             raise PeerError(f"calibration logged {len(curve)} steps; raise --calibrate-steps")
@@ -290,7 +296,7 @@ def train(args, extra: list[str]) -> int:
         raise PeerError(f"--steps {steps}: expected at least 1")
     cmd = build_cmd(args, extra, dataset, out / "lerobot", steps)
     print("[peers] " + shlex.join(cmd), flush=True)
-    timing = run_lerobot(cmd, out / "train.log", env)
+    timing = run_lerobot(cmd, out / "train.log", env, log_freq=min(args.log_freq, steps), batch_size=args.batch_size)
     ckpt = out / "lerobot" / "checkpoints" / "last" / "pretrained_model"
     if not (ckpt / "config.json").is_file():
         raise PeerError(f"lerobot-train finished but {ckpt}/config.json is missing (see {out / 'train.log'})")

@@ -657,3 +657,10 @@ def test_the_default_recipe_size_is_the_measured_one():
 
     measured = Path(__file__).resolve().parents[2] / "results" / "learn" / "a40i" / "size.json"
     assert SIZES["cpu"] == RecipeSize.model_validate(json.loads(measured.read_text()))
+
+
+def test_own_step_without_a_checkpoint_names_the_folder(tmp_path):
+    from wamcore.learn.recipe import SIZES, run_recipe
+
+    with pytest.raises(RuntimeError, match="no stage-2 checkpoint to evaluate"):
+        run_recipe(tmp_path / "r", SIZES["ci"], steps=("own",), progress=False)

@@ -108,3 +108,16 @@ def test_key_maps():
     assert serve.parse_map(["a/b=observation.images.x"], "--image-key") == {"a/b": "observation.images.x"}
     with pytest.raises(ValueError, match="--image-key 'observation/image': expected OPENPI_KEY=LEROBOT_FEATURE"):
         serve.parse_map(["observation/image"], "--image-key")
+
+
+def test_loss_curve_steps_come_from_the_log_frequency_not_the_rounded_counts(tmp_path):
+    """LeRobot prints 'step:1K smpl:8K' for steps 1,000-1,499: the curve counts logged lines."""
+    lines = [f"INFO step:{s} smpl:{b} ep:0 epch:0.1 loss:{loss} grdn:1.0 lr:1e-05" for s, b, loss in
+             (("500", "4K", 2.5), ("1K", "8K", 1.75), ("1K", "12K", 1.5), ("2K", "16K", 1.25))]
+    code = "import sys; [print(l) for l in sys.argv[1:]]; print('Checkpoint policy after step 2000')"
+    got = train.run_lerobot([sys.executable, "-c", code, train.START_MARK, *lines], tmp_path / "log.txt", env=None,
+                            log_freq=500, batch_size=8)["loss_curve"]
+    assert [p["step"] for p in got] == [500, 1000, 1500, 2000]
+    assert [p["samples"] for p in got] == [4000, 8000, 12000, 16000] and [p["loss"] for p in got] == [2.5, 1.75, 1.5, 1.25]
+    raw = train.run_lerobot([sys.executable, "-c", code, *lines], tmp_path / "log2.txt", env=None)["loss_curve"]
+    assert [p["step"] for p in raw] == [500, 1000, 1000, 2000]  # what the rounded counts alone would give
