@@ -106,3 +106,22 @@ def test_loaders_take_the_average_when_it_is_there(synthetic_dataset, run_factor
 
 def test_ema_is_off_by_default():
     assert not EmaSpec().enabled and EmaSpec(decay=0.99).enabled
+
+
+def test_low_precision_averages_resume_from_their_fp32_side_file(tmp_path):
+    from safetensors.torch import save_file
+
+    half = torch.nn.Parameter(torch.zeros(3, dtype=torch.bfloat16))
+    full = torch.nn.Parameter(torch.zeros(2))
+    avg = WeightAverage({"h": half, "f": full}, 0.5, warmup=False)
+    avg.average["h"].fill_(0.123456789)  # not representable in bf16
+    avg.average["f"].fill_(2.0)
+    with avg.swapped_in():
+        save_file({"h": half.detach().clone(), "f": full.detach().clone()}, str(tmp_path / "ema.safetensors"))
+    save_file({"h": avg.average["h"].clone()}, str(tmp_path / "ema_masters.safetensors"))
+    back = WeightAverage({"h": half, "f": full}, 0.5, warmup=False)
+    back.load(tmp_path / "ema.safetensors", tmp_path / "ema_masters.safetensors")
+    assert torch.equal(back.average["h"], avg.average["h"]) and torch.equal(back.average["f"], avg.average["f"])
+    rounded = WeightAverage({"h": half, "f": full}, 0.5, warmup=False)
+    rounded.load(tmp_path / "ema.safetensors")
+    assert not torch.equal(rounded.average["h"], avg.average["h"])  # bf16 alone loses the average's digits

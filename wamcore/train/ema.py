@@ -59,9 +59,12 @@ class WeightAverage:
                 for n, p in self.params.items():
                     p.copy_(saved[n])
 
-    def load(self, path: Path) -> None:
-        """Resume the average from a checkpoint's ``ema.safetensors``."""
+    def load(self, path: Path, masters: Path | None = None) -> None:
+        """Resume the average from a checkpoint's ``ema.safetensors`` and, for low-precision
+        parameters, its fp32 averages in ``masters`` (``ema_masters.safetensors``)."""
         saved = read_tensors(path)
+        if masters is not None:
+            saved.update(read_tensors(masters))
         missing = sorted(set(self.average) - set(saved))
         if missing:
             raise CheckpointError(f"{path}: no average of the trainable parameters {missing[:5]}"

@@ -287,7 +287,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
         if existing:
             side = existing[-1] / EMA_MASTERS_FILE
             if (existing[-1] / EMA_FILE).is_file():
-                ema.load(side if side.is_file() else existing[-1] / EMA_FILE)
+                ema.load(existing[-1] / EMA_FILE, side if side.is_file() else None)
             else:  # the average was switched on at this resume (an allowed config change)
                 logger.warning("%s: no %s; the moving average starts from the weights at step %d",
                                existing[-1], EMA_FILE, start)
