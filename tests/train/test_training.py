@@ -127,6 +127,30 @@ def test_stage2_starts_from_the_stage1_world_model(synthetic_dataset, run_factor
     assert all(p.requires_grad for p in policy.world.decoder.parameters())
 
 
+def test_a_stage1_checkpoint_older_than_a_spec_field_still_starts_stage2(synthetic_dataset, run_factory, tmp_path):
+    # a checkpoint written before vision.preset_patch_size existed: the field reads as its default
+    run = run_factory(synthetic_dataset, tmp_path, stage1={"steps": 1, "checkpoint_every": 1})
+    s1 = train(run, Stage1Runner(), progress=False).final_checkpoint
+    cfg_file = s1 / "config.json"
+    cfg = json.loads(cfg_file.read_text())
+    section = cfg["policy"] if "policy" in cfg else cfg
+    del section["vision"]["preset_patch_size"]
+    cfg_file.write_text(json.dumps(cfg))
+    run2 = run_factory(synthetic_dataset, tmp_path, stage1={"steps": 1}, stage2={"init_from": str(s1)})
+    policy = Stage2Runner().build(run2, run2.stage2)
+    saved = load_file(str(s1 / "model.safetensors"))
+    assert all(torch.equal(saved["world." + k], v) for k, v in policy.world.state_dict().items())
+    # a real difference is still an error naming the field
+    section["vision"]["image_size"] = section["vision"]["image_size"] + 8
+    cfg_file.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=r"config.json: policy.vision differs from this config in \['image_size'\]"):
+        Stage2Runner().build(run2, run2.stage2)
+    section["vision"]["feature_layer"] = "last"
+    cfg_file.write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match=r"policy.vision is not a valid VisionEncoderSpec"):
+        Stage2Runner().build(run2, run2.stage2)
+
+
 def test_data_that_contradicts_the_config_is_an_error_naming_the_field(synthetic_dataset, run_factory, tmp_path):
     run = run_factory(synthetic_dataset, tmp_path)
     data = run.model_dump(mode="json")

@@ -327,9 +327,14 @@ def load_stage1_world(policy: WorldActionPolicy, path: str | Path) -> None:
     ckpt = open_checkpoint(path, kind="stage1")
     src = ckpt.policy_config
     for field in ("vision", "world"):
-        mine = getattr(policy.config, field).model_dump(mode="json")
-        if src.get(field) != mine:
-            diff = sorted(k for k in set(mine) | set(src.get(field, {})) if mine.get(k) != src.get(field, {}).get(k))
+        spec = getattr(policy.config, field)
+        mine = spec.model_dump(mode="json")
+        try:  # through the spec, so a field added since the checkpoint was written reads as its default
+            theirs = type(spec).model_validate(src.get(field, {})).model_dump(mode="json")
+        except ValueError as e:
+            raise CheckpointError(f"{ckpt.path / 'config.json'}: policy.{field} is not a valid {type(spec).__name__}: {e}") from e
+        if theirs != mine:
+            diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise CheckpointError(f"{ckpt.path / 'config.json'}: policy.{field} differs from this config in {diff}")
     tensors = ckpt.weights()
     load_into(policy.world, tensors, ckpt.path / "model.safetensors", prefix="world.")
