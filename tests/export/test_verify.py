@@ -108,3 +108,24 @@ def test_cli_export_writes_and_verifies(exports, tmp_path, capsys):
                                                       "normalization.json"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folder left
     assert main(["verify", str(ckpt), str(out)]) == 0
+
+
+def test_export_of_a_policy_whose_expert_reads_the_wrist_view(tmp_path):
+    # expert_views: the wrist frame is in every probe (the policy cannot run without it), and the
+    # export keeps and verifies it like any other
+    from export_helpers import perturb, write_checkpoint
+
+    from wamcore.export.export import export_checkpoint
+    from wamcore.export.reachability import probe_inputs
+    from wamcore.policy.model import WorldActionPolicy
+    from wamcore.policy.presets import tiny_policy_config
+
+    torch.manual_seed(0)
+    policy = WorldActionPolicy(tiny_policy_config("qwen3vl", expert_views=["wrist"]))
+    assert all("wrist" in p.obs.images for p in probe_inputs(policy))
+    perturb(policy)
+    ckpt = write_checkpoint(tmp_path / "ckpt", policy)
+    result = export_checkpoint(ckpt, tmp_path / "export")
+    rep = verify_export(ckpt, result.path)
+    assert rep.ok, rep.problems
+    assert rep.checked["retained_identical"] == len(result.classification.keys_of("retained"))

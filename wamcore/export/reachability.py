@@ -137,18 +137,20 @@ class ReachabilityTrace:
 def probe_inputs(policy: nn.Module, seed: int = 0, device: torch.device | str | None = None) -> list[Probe]:
     """Inputs that reach every optional path of the canonical batch.
 
-    Views: main only; every view present; every optional view present but masked for
-    sample 0 (batch 2). Batch sizes 1 and 2. Each with the fast and the reference sampler.
+    Views: main only (with the views the expert reads, which every probe has); every view
+    present; every optional view present but masked for sample 0 (batch 2). Batch sizes 1 and 2. Each with the fast and the reference sampler.
     """
     cfg = policy.config
     dev = torch.device(device) if device is not None else next(policy.parameters()).device
     size = cfg.backbone.image_size or 224
-    optional = [v for v in policy.adapter.supported_views if v != MAIN_VIEW]
+    # the views the expert reads (expert_views) are in every probe: the policy cannot run without them
+    required = list(getattr(cfg, "expert_views", ()))
+    optional = [v for v in policy.adapter.supported_views if v != MAIN_VIEW and v not in required]
     gen = torch.Generator().manual_seed(seed)
 
     def images(b: int, views: Iterable[str]) -> dict[str, torch.Tensor]:
         return {v: torch.randint(0, 256, (b, size, size, 3), generator=gen, dtype=torch.uint8).to(dev)
-                for v in (MAIN_VIEW, *views)}
+                for v in (MAIN_VIEW, *required, *views)}
 
     def batch(b: int, views, mask: bool | None) -> CanonicalBatch:
         instr = [PROBE_INSTRUCTIONS[i % len(PROBE_INSTRUCTIONS)] for i in range(b)]
