@@ -664,3 +664,24 @@ def test_own_step_without_a_checkpoint_names_the_folder(tmp_path):
 
     with pytest.raises(RuntimeError, match="no stage-2 checkpoint to evaluate"):
         run_recipe(tmp_path / "r", SIZES["ci"], steps=("own",), progress=False)
+
+
+def test_a_later_recipe_call_with_other_settings_is_an_error_and_keeps_recipe_json(tmp_path):
+    from wamcore.errors import ConfigError
+    from wamcore.learn.recipe import SIZES, run_recipe
+
+    out = tmp_path / "r"
+    with pytest.raises(RuntimeError, match="no stage-2 checkpoint"):
+        run_recipe(out, SIZES["ci"], steps=("own",), progress=False, overrides=["policy.loss.lambda_distill=0.003"])
+    saved = (out / "recipe.json").read_text()
+    with pytest.raises(ConfigError, match=r"recipe.json: .*overrides \(--set\) \['policy.loss.lambda_distill=0.003'\] -> \[\]"):
+        run_recipe(out, SIZES["ci"], steps=("own",), progress=False)
+    other = SIZES["ci"].model_copy(update={"stage2_steps": SIZES["ci"].stage2_steps + 1})
+    with pytest.raises(ConfigError, match=r"size.stage2_steps"):
+        run_recipe(out, other, steps=("own",), progress=False, overrides=["policy.loss.lambda_distill=0.003"])
+    assert (out / "recipe.json").read_text() == saved
+    # what only chooses what is evaluated may change
+    curve = SIZES["ci"].model_copy(update={"eval_checkpoints": (1,), "video_fps": 10})
+    with pytest.raises(RuntimeError, match="no stage-2 checkpoint"):
+        run_recipe(out, curve, steps=("own",), progress=False, overrides=["policy.loss.lambda_distill=0.003"])
+    assert json.loads((out / "recipe.json").read_text())["size"]["eval_checkpoints"] == [1]

@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 from pydantic import Field, PositiveInt
 
+from wamcore.errors import ConfigError
 from wamcore.io import atomic_write_json
 from wamcore.specs import StrictModel
 
@@ -176,6 +177,34 @@ def load_size(ref: str) -> RecipeSize:
         raise ValueError(f"{ref}: invalid recipe size: {exc}") from exc
 
 
+#: size fields a later call may change: they choose what is evaluated, not what is recorded or trained
+EVAL_ONLY_SIZE_FIELDS = frozenset({"eval_checkpoints", "curve_trials", "video_fps", "sim_workers", "num_workers"})
+
+
+def check_same_recipe(path: Path, recipe: dict[str, Any]) -> None:
+    """A later call on an existing run must name the same backbone, ``--set`` overrides and size
+    (apart from :data:`EVAL_ONLY_SIZE_FIELDS`): recipe.json is the record of what made the run's
+    results, so a call that would change it is an error naming what differs."""
+    if not path.is_file():
+        return
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: unreadable ({e}); it records how this run was made") from e
+    diff = []
+    if saved.get("backbone") != recipe["backbone"]:
+        diff.append(f"backbone {saved.get('backbone')!r} -> {recipe['backbone']!r}")
+    if list(saved.get("overrides") or []) != recipe["overrides"]:
+        diff.append(f"overrides (--set) {list(saved.get('overrides') or [])} -> {recipe['overrides']}")
+    old_size = saved.get("size") or {}
+    for k in sorted(set(old_size) | set(recipe["size"])):
+        if k not in EVAL_ONLY_SIZE_FIELDS and k in old_size and old_size[k] != recipe["size"].get(k):
+            diff.append(f"size.{k} {old_size[k]!r} -> {recipe['size'].get(k)!r}")
+    if diff:
+        raise ConfigError(f"{path}: this run was made with other settings than this call's: {'; '.join(diff)}. "
+                          "Pass the same --size, --backbone and --set as recipe.json (or use a new --out)")
+
+
 def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str = "qwen3vl",
                steps: tuple[str, ...] = DEFAULT_STEPS, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
                progress: bool = True, stage2_stop_at: int | None = None,
@@ -200,8 +229,9 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     out = Path(out)
     run = run_config(out, cfg, backbone, ablate_subgoal, overrides)  # a bad --set fails before any work
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "recipe.json", {"size": cfg.model_dump(mode="json"), "backbone": backbone,
-                                            "overrides": list(overrides or [])})
+    recipe = {"size": cfg.model_dump(mode="json"), "backbone": backbone, "overrides": list(overrides or [])}
+    check_same_recipe(out / "recipe.json", recipe)
+    atomic_write_json(out / "recipe.json", recipe)
     tag = "no_subgoal" if ablate_subgoal else "subgoal"
     report: dict[str, Any] = {}
     timings_path = out / "timings.json"
