@@ -192,3 +192,24 @@ def test_compare_table_shows_how_small_a_tiny_p_is(tmp_path):
     assert (row["b_only_a"], row["c_only_b"]) == (36, 1)
     assert f"{row['p_value']:.1e}" == "5.5e-10" and "5.5e-10" in compare_table(res)
     assert "0.0000" not in compare_table(res)
+
+
+def test_compare_suites_pairs_a_one_suite_run_with_a_two_suite_run(tmp_path, capsys):
+    two = EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=(0,), max_steps=10),
+                           SuiteSpec(name="libero_object_swap", tasks=(0,), max_steps=10)), trials_per_task=4)
+    one = two.model_copy(update={"suites": two.suites[:1]})
+    a = {(s, 0, e): e < 2 for s in ("libero_object", "libero_object_swap") for e in range(4)}
+    b = {("libero_object", 0, e): e >= 1 for e in range(4)}
+    _write_folder(tmp_path / "a", two, a)
+    _write_folder(tmp_path / "b", one, b)
+    with pytest.raises(ResultsError, match=r"differing fields: \['suites'\]"):
+        compare_folders(tmp_path / "a", tmp_path / "b")
+    res = compare_folders(tmp_path / "a", tmp_path / "b", suites=["libero_object"])
+    assert [r["group"] for r in res["suites"]] == ["libero_object"] and res["complete"]
+    p = res["pooled"]
+    assert (p["episodes"], p["successes_a"], p["successes_b"], p["b_only_a"], p["c_only_b"]) == (4, 2, 3, 1, 2)
+    assert res["only_suites"] == ["libero_object"]
+    with pytest.raises(ResultsError, match=r"--suites \['libero_object_swap'\] not in its eval spec"):
+        compare_folders(tmp_path / "a", tmp_path / "b", suites=["libero_object_swap"])
+    assert main(["compare", str(tmp_path / "a"), str(tmp_path / "b"), "--suites", "libero_object"]) == 0
+    assert "libero_object " in capsys.readouterr().out

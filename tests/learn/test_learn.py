@@ -650,13 +650,22 @@ def test_own_spec_is_the_recording_over_its_training_placements():
 
 
 def test_the_default_recipe_size_is_the_measured_one():
-    """--size cpu is the size results/learn/a40i ran and measured (its size.json, every field)."""
+    # the cpu size gives exactly the run config the committed result was trained with (its size
+    # file plus its --set items, recipe.json), and the result's size file reads back to it
     from pathlib import Path
 
-    from wamcore.learn.recipe import SIZES, RecipeSize
+    from wamcore.learn.recipe import SIZES, RecipeSize, run_config
 
-    measured = Path(__file__).resolve().parents[2] / "results" / "learn" / "a40i" / "size.json"
-    assert SIZES["cpu"] == RecipeSize.model_validate(json.loads(measured.read_text()))
+    measured = Path(__file__).resolve().parents[2] / "results" / "learn" / "final_official_style"
+    recipe = json.loads((measured / "recipe.json").read_text())
+    saved = json.loads((measured / "train" / "stage2" / "run_config.json").read_text())
+    out = Path(saved["data"]["dataset"]).parent  # the run's --out, as the saved paths name it
+    mine = run_config(out, SIZES["cpu"]).model_dump(mode="json")
+    as_run = run_config(out, RecipeSize.model_validate(json.loads((measured / "size.json").read_text())),
+                        overrides=recipe["overrides"]).model_dump(mode="json")
+    for section in ("policy", "data", "stage1", "stage2"):
+        assert mine[section] == saved[section] == as_run[section], section
+    assert recipe["backbone"] == "qwen3vl"
 
 
 def test_own_step_without_a_checkpoint_names_the_folder(tmp_path):

@@ -12,6 +12,8 @@ def register(sub) -> None:
     p.add_argument("--out", help="also write the JSON result to this file")
     p.add_argument("--allow-incomplete", action="store_true",
                    help="compare only the complete pairs when episodes of the eval spec are missing (warns loudly)")
+    p.add_argument("--suites", nargs="+", metavar="SUITE",
+                   help="compare only these suites (each folder's eval spec cut down to them first)")
     p.set_defaults(func=run)
 
 
@@ -26,7 +28,7 @@ def run(args) -> int:
 
     try:
         result = compare_folders(args.results_a, args.results_b, max_drop_pp=args.max_drop,
-                                 allow_incomplete=args.allow_incomplete)
+                                 allow_incomplete=args.allow_incomplete, suites=args.suites)
     except (ValueError, OSError) as exc:  # a folder that is not a results folder, unreadable, or incomplete
         raise UsageError(str(exc)) from exc
     if incomplete_warning(result):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from math import comb
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from wamcore.eval.results import ResultsError, key_of, key_str, read_records, read_spec
 from wamcore.eval.spec import spec_differences
@@ -61,25 +61,38 @@ def _listed(keys: list, limit: int = 20) -> str:
 OUTCOME_NEUTRAL_FIELDS = ("render_cameras",)
 
 
+def _only_suites(spec, names: Sequence[str], path: str | Path):
+    have = [s.name for s in spec.suites]
+    unknown = [n for n in names if n not in have]
+    if unknown:
+        raise ResultsError(f"{path}: --suites {unknown} not in its eval spec (it has {have})")
+    return spec.model_copy(update={"suites": tuple(s for s in spec.suites if s.name in names)})
+
+
 def compare_folders(path_a: str | Path, path_b: str | Path, max_drop_pp: float = 2.0,
-                    allow_incomplete: bool = False) -> dict[str, Any]:
+                    allow_incomplete: bool = False, suites: Sequence[str] | None = None) -> dict[str, Any]:
     """Pair episodes by (suite, task, episode) and compare B against A (B's drop is checked).
 
     The pairs must be exactly the episodes of the eval spec: unpaired keys, spec keys missing
     from both folders and keys outside the spec are errors that name them. With
     ``allow_incomplete`` only the spec's keys present in both folders are compared, and the
-    result says ``complete: false`` and lists what was left out.
+    result says ``complete: false`` and lists what was left out. ``suites``: compare only these
+    suites, each spec cut down to them first (a run of one suite pairs with a run of two).
     """
     from wamcore.eval.keys import all_keys
     from wamcore.eval.libero_env import resolve_tasks
 
     spec_a, spec_b = read_spec(path_a), read_spec(path_b)
+    if suites:
+        spec_a, spec_b = _only_suites(spec_a, suites, path_a), _only_suites(spec_b, suites, path_b)
     diff = spec_differences(spec_a.model_dump(mode="json"), spec_b.model_dump(mode="json"))
     neutral = [d for d in diff if d in OUTCOME_NEUTRAL_FIELDS]
     diff = [d for d in diff if d not in OUTCOME_NEUTRAL_FIELDS]
     if diff:
         raise ResultsError(f"{path_a} and {path_b} were evaluated with different eval specs; differing fields: {diff}")
     ra, rb = read_records(path_a), read_records(path_b)
+    if suites:
+        ra, rb = [r for r in ra if r["suite"] in suites], [r for r in rb if r["suite"] in suites]
     a = {key_of(r): r for r in ra}
     b = {key_of(r): r for r in rb}
     only_a, only_b = sorted(set(a) - set(b)), sorted(set(b) - set(a))
@@ -126,6 +139,7 @@ def compare_folders(path_a: str | Path, path_b: str | Path, max_drop_pp: float =
         "missing_keys": [key_str(k) for k in missing],
         "extra_keys": [key_str(k) for k in extra],
         "ignored_spec_differences": neutral,
+        "only_suites": list(suites) if suites else None,
     }
 
 

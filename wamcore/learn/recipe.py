@@ -40,10 +40,9 @@ DEFAULT_STEPS = tuple(s for s in STEPS if s != "own")
 
 
 class RecipeSize(StrictModel):
-    """What the recipe records, trains and evaluates. The defaults are the CPU recipe as it was
-    run and measured (``results/learn/a40i``: 40 demonstrations, basket and soup anchored,
-    stage 1 800 x 32, stage 2 3,000 x 16): about 65 minutes on 2 cores, recording, training,
-    evaluation and baselines together."""
+    """What the recipe records, trains and evaluates. ``SIZES["cpu"]``, the default, is the CPU
+    recipe as it was run and measured (``results/learn/final_official_style``); the field
+    defaults are the earlier wide-placement size (``results/learn/a40i``)."""
 
     tasks: tuple[int, ...] = (0,)
     demos_per_task: PositiveInt = 40
@@ -88,10 +87,22 @@ class RecipeSize(StrictModel):
     video_fps: PositiveInt = 5
     #: overrides of the cpu policy preset (sections merge), e.g. {"expert": {"layers": 6}}
     policy: dict[str, Any] = Field(default_factory=dict)
+    #: stage 2's EMA of the weights (``stage2.ema.decay``; None: off), which evaluation then uses
+    ema_decay: float | None = Field(default=None, gt=0.0, lt=1.0)
+
+
+#: every object within +-3 cm of its official state-0 spot at its official yaw: official-style
+#: layouts, none within 1 cm (every object) of an official init state (the recipe's check step)
+OFFICIAL_STYLE = ("alphabet_soup_1", "basket_1", "butter_1", "cream_cheese_1", "milk_1", "salad_dressing_1",
+                  "tomato_sauce_1")
 
 
 SIZES = {
-    "cpu": RecipeSize(),
+    # results/learn/final_official_style: about 45 minutes on 2 cores, all steps together
+    "cpu": RecipeSize(anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03, checkpoint_every=500,
+                      eval_checkpoints=(1500,), ema_decay=0.999,
+                      policy={"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
+                              "expert": {"sample_temperature": 0.0, "chunk_ensemble": 0.5}}),
     # every step at the smallest size (tests, a smoke run)
     "ci": RecipeSize(demos_per_task=2, stage1_steps=4, stage1_batch=4, stage2_steps=4, stage2_batch=2,
                      val_episodes=0, checkpoint_every=2, warmup_steps=0, num_workers=0),
@@ -157,7 +168,8 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
         "stage2": {**common, "steps": size.stage2_steps, "batch_size": size.stage2_batch,
                    "output_dir": str(train_dir / "stage2"),
                    "optim": {**optim, "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
-                   "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}")},
+                   "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}"),
+                   **({"ema": {"decay": size.ema_decay}} if size.ema_decay is not None else {})},
     }, overrides)
 
 
