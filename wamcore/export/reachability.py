@@ -138,13 +138,14 @@ def probe_inputs(policy: nn.Module, seed: int = 0, device: torch.device | str | 
     """Inputs that reach every optional path of the canonical batch.
 
     Views: main only (with the views the expert reads, which every probe has); every view
-    present; every optional view present but masked for sample 0 (batch 2). Batch sizes 1 and 2. Each with the fast and the reference sampler.
+    present; every optional view present but masked for sample 0 (batch 2). Batch sizes 1 and
+    2. Each with the fast and the reference sampler.
     """
     cfg = policy.config
     dev = torch.device(device) if device is not None else next(policy.parameters()).device
     size = cfg.backbone.image_size or 224
-    # the views the expert reads (expert_views) are in every probe: the policy cannot run without them
-    required = list(getattr(cfg, "expert_views", ()))
+    # the policy cannot run without the views its expert reads, so every probe has them
+    required = list(cfg.expert_views)
     optional = [v for v in policy.adapter.supported_views if v != MAIN_VIEW and v not in required]
     gen = torch.Generator().manual_seed(seed)
 
