@@ -151,6 +151,22 @@ def test_spec_placements_left_out_when_unset_and_round_trip():
         PlacementSpec(seed=7)  # the evaluation's seed range
 
 
+def test_slot_shuffling_is_only_for_anchored_objects_and_reaches_the_record_spec():
+    from wamcore.eval.placements import PlacementSpec
+    from wamcore.learn.recipe import RecipeSize, record_spec
+
+    with pytest.raises(ValueError, match=r"placements.shuffle: \['milk_1'\] are not in placements.anchored"):
+        PlacementSpec(anchored=("basket_1",), shuffle=("milk_1",))
+    with pytest.raises(ValueError, match="names an object twice"):
+        PlacementSpec(anchored=("milk_1",), shuffle=("milk_1", "milk_1"))
+    with pytest.raises(ValueError, match="shuffle_fraction"):
+        PlacementSpec(anchored=("milk_1",), shuffle=("milk_1",), shuffle_fraction=1.5)
+    size = RecipeSize(anchored=("basket_1", "milk_1", "butter_1"), shuffle=("milk_1", "butter_1"), shuffle_fraction=0.25)
+    p = record_spec(size).placements
+    assert p.shuffle == ("milk_1", "butter_1") and p.shuffle_fraction == 0.25
+    assert record_spec(RecipeSize()).placements.shuffle == ()  # off unless asked
+
+
 @given(st.sampled_from(["libero_object", "libero_spatial", "libero_goal", "libero_10", "libero_90"]),
        st.sampled_from(["", "_swap", "_lan", "_object", "_with_mug"]))
 def test_libero_pro_variants_take_their_standard_suites_budget(base, suffix):
@@ -656,7 +672,7 @@ def test_the_default_recipe_size_is_the_measured_one():
 
     from wamcore.learn.recipe import SIZES, RecipeSize, run_config
 
-    measured = Path(__file__).resolve().parents[2] / "results" / "learn" / "final_official_style"
+    measured = Path(__file__).resolve().parents[2] / "results" / "learn" / "final_official_style" / "constant_lr"
     recipe = json.loads((measured / "recipe.json").read_text())
     saved = json.loads((measured / "train" / "stage2" / "run_config.json").read_text())
     out = Path(saved["data"]["dataset"]).parent  # the run's --out, as the saved paths name it

@@ -65,6 +65,28 @@ def test_wide_placements_are_reproducible_spread_and_apart(wide, official):
     assert "libero_object/0/3" in {h["eval_key"] for h in hits}
 
 
+def test_shuffled_slots_put_each_object_of_the_group_at_another_ones_official_spot(official):
+    ref = official["libero_object"][0]
+    group = ("alphabet_soup_1", "butter_1", "milk_1", "tomato_sauce_1")
+    spec = WIDE.model_copy(update={"anchored": ("basket_1", *group), "shuffle": group, "yaw_range": 0.0})
+    poses = describe(_spec(8, spec), "libero_object", 0)["poses"]
+    assert poses == describe(_spec(8, spec), "libero_object", 0)["poses"]  # reproducible
+    moved = 0
+    for p in poses:
+        slots = []
+        for n in group:
+            near = [m for m in group if max(abs(p[n][i] - ref[m][i]) for i in (0, 1)) <= spec.jitter + 1e-6]
+            assert len(near) == 1, (n, near)  # within jitter of exactly one slot of the group
+            slots.append(near[0])
+        assert sorted(slots) == sorted(group)  # a permutation: every slot taken once
+        moved += slots[0] != "alphabet_soup_1"
+        assert max(abs(p["basket_1"][i] - ref["basket_1"][i]) for i in (0, 1)) <= spec.jitter + 1e-6
+    assert moved >= 4  # the target leaves its own slot in most of them (3 of 4 slots are others')
+    none = describe(_spec(8, spec.model_copy(update={"shuffle_fraction": 0.0})), "libero_object", 0)["poses"]
+    for p in none:
+        assert all(max(abs(p[n][i] - ref[n][i]) for i in (0, 1)) <= spec.jitter + 1e-6 for n in group)
+
+
 class PoseSpy:
     """Zero actions; keeps the object poses the worker reports at each episode's first step."""
 

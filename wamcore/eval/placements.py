@@ -9,7 +9,10 @@ closer than their footprints plus ``clearance`` and no contact between objects. 
 trial ``i`` depends only on (``seed``, task, i) through a tagged stream that no evaluation
 draws from, so a placement is reproduced exactly in any process; the robot and everything else
 come from the task's official init state 0. Objects named in ``anchored`` stay within ``jitter``
-of their official state-0 position (the basket, say), the others roam.
+of their official state-0 position (the basket, say), the others roam. Objects named in
+``shuffle`` (a subset of ``anchored``) trade official slots: in a trial that shuffles (a fraction
+``shuffle_fraction`` of them, drawn per trial), each takes the state-0 position of another object
+of the group under a uniform random permutation, so the target is seen at every slot of the scene.
 
 A placement is described by each movable object's world x, y, z and yaw (radians): pre-settle,
 as set in the state. :func:`coincidences` compares those with the official init states of the
@@ -23,7 +26,7 @@ import math
 from typing import Any, Sequence
 
 import numpy as np
-from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt
+from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
 
 from wamcore.specs import StrictModel
 
@@ -59,6 +62,20 @@ class PlacementSpec(StrictModel):
     anchored: tuple[str, ...] = ()
     jitter: NonNegativeFloat = 0.05
     footprint_scale: PositiveFloat = 1.0
+    #: anchored objects that trade their official slots under a random permutation per trial
+    shuffle: tuple[str, ...] = ()
+    #: the share of trials that shuffle (each trial draws it); the others keep every slot
+    shuffle_fraction: float = Field(default=1.0, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _shuffle_is_anchored(self) -> "PlacementSpec":
+        loose = sorted(set(self.shuffle) - set(self.anchored))
+        if loose:
+            raise ValueError(f"placements.shuffle: {loose} are not in placements.anchored; only anchored objects "
+                             "have an official slot to trade")
+        if len(set(self.shuffle)) != len(self.shuffle):
+            raise ValueError(f"placements.shuffle: {list(self.shuffle)} names an object twice")
+        return self
 
 
 # --------------------------------------------------------------------------- scene access
@@ -169,9 +186,10 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
     objects = movable_objects(env)
     if not objects:
         raise ValueError("placements: the scene has no movable object with a free joint")
-    unknown = sorted(set(spec.anchored) - set(objects))
-    if unknown:
-        raise ValueError(f"placements.anchored: {unknown} are not movable objects of this scene {sorted(objects)}")
+    for field in ("anchored", "shuffle"):
+        unknown = sorted(set(getattr(spec, field)) - set(objects))
+        if unknown:
+            raise ValueError(f"placements.{field}: {unknown} are not movable objects of this scene {sorted(objects)}")
     base = np.asarray(official[0], dtype=np.float64)
     nq = sim.model.nq
     all_xy = np.concatenate([np.asarray(official)[:, 1 + a:1 + a + 2] for a in objects.values()])
@@ -183,7 +201,12 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
     out = []
     for trial in range(trials):
         rng = placement_rng(spec, task, trial)
+        shuffles = bool(spec.shuffle) and rng.uniform() < spec.shuffle_fraction
         for _ in range(spec.max_tries):
+            slot = {n: n for n in objects}  # whose official state-0 position each object takes
+            if shuffles:  # a fresh permutation per try: some cannot fit (a wide object in a tight slot)
+                group = sorted(spec.shuffle)
+                slot.update(zip(group, (group[i] for i in rng.permutation(len(group)))))
             state = base.copy()
             q = state[1:1 + nq]
             placed: dict[str, np.ndarray] = {}
@@ -191,7 +214,8 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
             for n in order:
                 a = objects[n]
                 if n in spec.anchored:
-                    xy = base[1 + a:1 + a + 2] + rng.uniform(-spec.jitter, spec.jitter, size=2)
+                    home = objects[slot[n]]
+                    xy = base[1 + home:1 + home + 2] + rng.uniform(-spec.jitter, spec.jitter, size=2)
                 else:
                     xy = rng.uniform(lo, hi)
                 yaw = rng.uniform(-spec.yaw_range, spec.yaw_range)

@@ -41,7 +41,7 @@ DEFAULT_STEPS = tuple(s for s in STEPS if s != "own")
 
 class RecipeSize(StrictModel):
     """What the recipe records, trains and evaluates. ``SIZES["cpu"]``, the default, is the CPU
-    recipe as it was run and measured (``results/learn/final_official_style``); the field
+    recipe as it was run and measured (``results/learn/final_official_style/constant_lr``); the field
     defaults are the earlier wide-placement size (``results/learn/a40i``)."""
 
     tasks: tuple[int, ...] = (0,)
@@ -54,6 +54,10 @@ class RecipeSize(StrictModel):
     yaw_range: float = Field(default=0.5235987755982988, ge=0.0, le=3.141592653589793)
     #: how far an anchored object moves from its official spot, in x and y (metres)
     jitter: float = Field(default=0.05, ge=0.0)
+    #: anchored objects that trade official slots under a random permutation (the target then
+    #: roams over the scene's slots), in a share ``shuffle_fraction`` of the demonstrations
+    shuffle: tuple[str, ...] = ()
+    shuffle_fraction: float = Field(default=1.0, ge=0.0, le=1.0)
     #: noise injection while recording (recovery data): Gaussian spread added to every executed
     #: action, per dimension; the recorded action stays the scripted policy's clean one (None: off)
     record_noise: tuple[float, ...] | None = None
@@ -72,6 +76,9 @@ class RecipeSize(StrictModel):
     stage2_batch: PositiveInt = 16
     lr: float = 5e-4
     warmup_steps: int = 200
+    #: stage 2's learning rate after warmup: held ("constant") or decayed to zero ("cosine");
+    #: stage 1 always decays
+    stage2_schedule: Literal["cosine", "constant"] = "cosine"
     checkpoint_every: PositiveInt = 1000
     keep_checkpoints: PositiveInt = 6
     #: DataLoader workers: from the frame cache a sample costs ~0.2 ms against ~1 s of model per
@@ -98,9 +105,9 @@ OFFICIAL_STYLE = ("alphabet_soup_1", "basket_1", "butter_1", "cream_cheese_1", "
 
 
 SIZES = {
-    # results/learn/final_official_style: 49 minutes on 2 cores, all steps together
+    # results/learn/final_official_style/constant_lr: about 50 minutes on 2 cores, all steps together
     "cpu": RecipeSize(anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03, checkpoint_every=500,
-                      eval_checkpoints=(1500,), ema_decay=0.999,
+                      stage2_schedule="constant", eval_checkpoints=(1500,), ema_decay=0.999,
                       policy={"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
                               "expert": {"sample_temperature": 0.0, "chunk_ensemble": 0.5}}),
     # every step at the smallest size (tests, a smoke run)
@@ -119,7 +126,8 @@ def record_spec(size: RecipeSize):
                     trials_per_task=size.demos_per_task, render_size=size.render_size, **extra,
                     policy_image_size=size.image_size, hard_reset=False,
                     placements=PlacementSpec(seed=size.placement_seed, anchored=size.anchored,
-                                             yaw_range=size.yaw_range, jitter=size.jitter))
+                                             yaw_range=size.yaw_range, jitter=size.jitter,
+                                             shuffle=size.shuffle, shuffle_fraction=size.shuffle_fraction))
 
 
 def own_spec(size: RecipeSize):
@@ -167,7 +175,8 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
                    "output_dir": str(out / "train" / "stage1"), "optim": {**optim, "lr_world": 1e-3}},
         "stage2": {**common, "steps": size.stage2_steps, "batch_size": size.stage2_batch,
                    "output_dir": str(train_dir / "stage2"),
-                   "optim": {**optim, "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
+                   "optim": {**optim, "schedule": size.stage2_schedule,
+                             "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
                    "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}"),
                    **({"ema": {"decay": size.ema_decay}} if size.ema_decay is not None else {})},
     }, overrides)
