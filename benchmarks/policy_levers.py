@@ -14,7 +14,8 @@ LEVERS.json lists the rows, each a results folder of ``wamcore eval`` (or of a r
 For every row: successes / episodes per suite, the time its training and recording cost (the
 named entries of its recipe's ``timings.json``; a row that only changes inference costs
 nothing more), and the exact McNemar test against the base row on the paired keys
-(``wamcore compare``'s), and, where a row names one, the open-loop action error of
+(``wamcore compare``'s; a row with ``"paired": false`` starts from other placements under the same
+keys, so it gets no test against the base, and ``"vs": NAME`` tests it against that row instead), and, where a row names one, the open-loop action error of
 ``wamcore learn open-loop --json-out`` over the mean-action baseline's. Writes ``levers.json`` and ``levers.md`` into ``--out`` and prints the
 table.
 """
@@ -31,7 +32,7 @@ from wamcore.eval.stats import compare_folders
 from wamcore.io import atomic_write_json, atomic_write_text
 
 
-def _row(row: dict, base_eval: str | None) -> dict:
+def _row(row: dict, base_eval: str | None, evals: dict[str, str]) -> dict:
     folder = Path(row["eval"])
     recs = read_records(folder)
     if not recs:
@@ -50,13 +51,15 @@ def _row(row: dict, base_eval: str | None) -> dict:
         cost = round(sum(t[k] for k in row.get("cost", [])), 1)
     out = {"name": row["name"], "what": row.get("what", ""), "eval": str(folder),
            "suites": {k: {"successes": v[0], "episodes": v[1]} for k, v in suites.items()},
-           "cost_s": cost, "same_training_as": row.get("same_training_as")}
+           "cost_s": cost, "same_training_as": row.get("same_training_as"), "paired": row.get("paired", True)}
     if row.get("open_loop"):  # wamcore learn open-loop --json-out: error over the mean-action baseline's
         ol = json.loads(Path(row["open_loop"]).read_text())
         out["open_loop_ratio"] = {k: round(v, 3) for k, v in ol["ratio"].items()}
-    if base_eval is not None and base_eval != str(folder):
-        cmp = compare_folders(base_eval, folder)["pooled"]
-        out["vs_base"] = {"only_base": cmp["b_only_a"], "only_lever": cmp["c_only_b"], "p_value": cmp["p_value"]}
+    ref = evals[row["vs"]] if row.get("vs") else (base_eval if row.get("paired", True) else None)
+    if ref is not None and ref != str(folder):
+        cmp = compare_folders(ref, folder)["pooled"]
+        out["vs_base"] = {"only_base": cmp["b_only_a"], "only_lever": cmp["c_only_b"], "p_value": cmp["p_value"],
+                          "reference": row.get("vs")}
     return out
 
 
@@ -69,7 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     rows = spec["rows"]
     base = next((r for r in rows if r["name"] == spec.get("base")), None)
     base_eval = str(Path(base["eval"])) if base else None
-    table = [_row(r, base_eval) for r in rows]
+    evals = {r["name"]: str(Path(r["eval"])) for r in rows}
+    unknown = [r["vs"] for r in rows if r.get("vs") and r["vs"] not in evals]
+    if unknown:
+        raise SystemExit(f"{args.levers}: 'vs' names no row: {unknown}")
+    table = [_row(r, base_eval, evals) for r in rows]
     suites = sorted({s for t in table for s in t["suites"]})
     head = (["lever", "what"] + suites + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
              "open-loop error / mean-action's (translation, rotation, gripper)"])
@@ -82,7 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         cells.append(f"{t['cost_s']:,.0f}" if t["cost_s"] is not None else
                      (f"(that of {t['same_training_as']})" if t["same_training_as"] else ""))
         vs = t.get("vs_base")
-        cells.append(f"{vs['only_base']} / {vs['only_lever']}, p = {vs['p_value']:.3g}" if vs else "")
+        cells.append((f"vs {vs['reference']}: " if vs and vs["reference"] else "") +
+                     f"{vs['only_base']} / {vs['only_lever']}, p = {vs['p_value']:.3g}" if vs else
+                     ("other placements: not paired" if t["paired"] is False else ""))
         ol = t.get("open_loop_ratio")
         cells.append(f"{ol['translation']:.2f}, {ol['rotation']:.2f}, {ol['gripper']:.2f}" if ol else "")
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")

@@ -52,3 +52,40 @@ def test_lever_table_compares_each_row_with_the_base(tmp_path):
     assert rows[1]["suites"]["libero_object"] == {"successes": 6, "episodes": 50}
     assert (rows[1]["vs_base"]["only_base"], rows[1]["vs_base"]["only_lever"]) == (2, 4)  # results/learn/a40i
     assert rows[1]["vs_base"]["p_value"] == pytest.approx(0.6875)
+
+
+def test_a_lever_row_from_other_placements_gets_no_paired_test(tmp_path):
+    levers = _load("benchmarks/policy_levers.py")
+    spec = {"base": "learned", "rows": [
+        {"name": "learned", "what": "a40i", "eval": str(A40I / "subgoal" / "step-00003000")},
+        {"name": "elsewhere", "what": "its own recording", "eval": str(A40I / "no_subgoal" / "step-00003000"),
+         "paired": False}]}
+    (tmp_path / "levers.json").write_text(json.dumps(spec))
+    assert levers.main([str(tmp_path / "levers.json"), "--out", str(tmp_path / "out")]) == 0
+    row = json.loads((tmp_path / "out" / "levers.json").read_text())["rows"][1]
+    assert "vs_base" not in row and row["paired"] is False
+    assert "other placements: not paired" in (tmp_path / "out" / "levers.md").read_text()
+    # "vs" pairs a row with another row than the base (its own training's reference)
+    spec["rows"].append({"name": "after", "eval": str(A40I / "subgoal" / "step-00003000"), "vs": "elsewhere"})
+    (tmp_path / "levers.json").write_text(json.dumps(spec))
+    assert levers.main([str(tmp_path / "levers.json"), "--out", str(tmp_path / "out")]) == 0
+    row = json.loads((tmp_path / "out" / "levers.json").read_text())["rows"][2]
+    assert row["vs_base"]["reference"] == "elsewhere" and (row["vs_base"]["only_base"], row["vs_base"]["only_lever"]) == (4, 2)
+    assert "vs elsewhere: 4 / 2" in (tmp_path / "out" / "levers.md").read_text()
+    spec["rows"][2]["vs"] = "nobody"
+    (tmp_path / "levers.json").write_text(json.dumps(spec))
+    with pytest.raises(SystemExit, match="'vs' names no row"):
+        levers.main([str(tmp_path / "levers.json")])
+
+
+def test_placement_slots_assigns_each_object_its_nearest_official_spot():
+    slots = _load("benchmarks/placement_slots.py")
+    official = {"alphabet_soup_1": [0.0, 0.0], "butter_1": [0.2, 0.0], "basket_1": [0.0, 0.3]}
+    swap = {"alphabet_soup_1": [0.2, 0.0], "butter_1": [0.0, 0.0], "basket_1": [0.0, 0.3]}
+    rec = [{"key": "a", "placement": {"alphabet_soup_1": [0.01, 0.0], "butter_1": [0.19, 0.01], "basket_1": [0, 0.3]}},
+           {"key": "b", "placement": {"alphabet_soup_1": [0.21, 0.0], "butter_1": [0.02, 0.0], "basket_1": [0, 0.3]}},
+           {"key": "c", "placement": {"alphabet_soup_1": [0.18, 0.02], "butter_1": [0.0, 0.3], "basket_1": [0, 0.02]}}]
+    t = slots.slot_table(rec, official, swap)
+    assert t["target_slot_counts"] == {"alphabet_soup_1": 1, "butter_1": 2}
+    assert [r["shuffled"] for r in t["rows"]] == [False, True, True]
+    assert t["target_at_swap_slot"] == 2 and t["exact_swap_permutation"] == 1
