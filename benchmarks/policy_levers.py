@@ -15,9 +15,10 @@ For every row: successes / episodes per suite, the time its training and recordi
 named entries of its recipe's ``timings.json``; a row that only changes inference costs
 nothing more), and the exact McNemar test against the base row on the paired keys
 (``wamcore compare``'s; a row with ``"paired": false`` starts from other placements under the same
-keys, so it gets no test against the base, and ``"vs": NAME`` tests it against that row instead), and, where a row names one, the open-loop action error of
-``wamcore learn open-loop --json-out`` over the mean-action baseline's. Writes ``levers.json`` and ``levers.md`` into ``--out`` and prints the
-table.
+keys, so it gets no test against the base, and ``"vs": NAME`` tests it against that row instead),
+and, where a row names one, the open-loop action error of ``wamcore learn open-loop --json-out``
+over the mean-action baseline's. Writes ``levers.json`` and ``levers.md`` into ``--out`` and
+prints the table.
 """
 
 from __future__ import annotations

@@ -119,6 +119,14 @@ def test_rerun_skips_recorded_episodes_and_a_different_spec_is_refused(expert_ru
     out, spec, _, _, _ = expert_run
     again = record_dataset(make_scripted_policy(), spec, out, progress=False)
     assert again["recorded"] == 0 and again["episodes"] == 2
+    # a record file written before a field existed (it has its default) resumes the same
+    path = out / RECORD_FILE
+    saved = path.read_text()
+    older = json.loads(saved)
+    del older["record"]["after_success_steps"], older["eval_spec"]["actions_per_chunk"]
+    path.write_text(json.dumps(older))
+    assert record_dataset(make_scripted_policy(), spec, out, progress=False)["recorded"] == 0
+    path.write_text(saved)
     with pytest.raises(RecordError, match=r"eval_spec\.policy_image_size.*eval_spec\.render_size"):
         record_dataset(make_scripted_policy(), _spec((1, 3), max_steps=220, size=32), out, progress=False)
     with pytest.raises(RecordError, match=r"record\.after_success_steps"):

@@ -86,6 +86,18 @@ def _config(spec: EvalSpec, options: RecordOptions, policy_info: dict[str, Any])
             "record": options.model_dump(mode="json"), "policy": policy_info}
 
 
+def _saved_config(saved: dict[str, Any]) -> dict[str, Any]:
+    """A saved record config read through today's models, so a field added since (with its
+    default) is not a difference; a part the models refuse is compared as saved."""
+    out = dict(saved)
+    for key, model in (("eval_spec", EvalSpec), ("record", RecordOptions)):
+        try:
+            out[key] = model.model_validate(saved[key]).model_dump(mode="json")
+        except (KeyError, TypeError, ValueError):
+            pass
+    return out
+
+
 def _check_spec(spec: EvalSpec) -> None:
     if not spec.render_cameras:
         raise EvalInputError("render_cameras: recording needs camera images, the eval spec has render_cameras=false")
@@ -144,7 +156,7 @@ def record_dataset(
     config = _config(spec, options, policy_info)
     cfg_path = out / RECORD_FILE
     if cfg_path.exists():
-        saved = json.loads(cfg_path.read_text())
+        saved = _saved_config(json.loads(cfg_path.read_text()))
         diff = spec_differences(saved, config)
         if diff:
             raise RecordError(f"{cfg_path} was recorded with a different setup; differing fields: {diff}. "
