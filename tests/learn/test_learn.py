@@ -167,6 +167,15 @@ def test_slot_shuffling_is_only_for_anchored_objects_and_reaches_the_record_spec
     assert record_spec(RecipeSize()).placements.shuffle == ()  # off unless asked
 
 
+def test_a_recipe_with_a_bad_placement_field_fails_before_any_work(tmp_path):
+    from wamcore.learn.recipe import SIZES, run_recipe
+
+    bad = SIZES["ci"].model_copy(update={"shuffle": ("milk_1",)})  # not anchored
+    with pytest.raises(ValueError, match="placements.shuffle"):
+        run_recipe(tmp_path / "r", bad, steps=("record",), progress=False)
+    assert not (tmp_path / "r").exists()
+
+
 @given(st.sampled_from(["libero_object", "libero_spatial", "libero_goal", "libero_10", "libero_90"]),
        st.sampled_from(["", "_swap", "_lan", "_object", "_with_mug"]))
 def test_libero_pro_variants_take_their_standard_suites_budget(base, suffix):

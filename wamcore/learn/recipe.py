@@ -249,6 +249,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
         raise ValueError(f"steps: unknown {unknown}; choose from {list(STEPS)}")
     out = Path(out)
     run = run_config(out, cfg, backbone, ablate_subgoal, overrides)  # a bad --set fails before any work
+    record_spec(cfg)  # and so does a bad placement field (shuffle naming an object not anchored, say)
     out.mkdir(parents=True, exist_ok=True)
     recipe = {"size": cfg.model_dump(mode="json"), "backbone": backbone, "overrides": list(overrides or [])}
     check_same_recipe(out / "recipe.json", recipe)
