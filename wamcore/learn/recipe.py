@@ -105,7 +105,7 @@ OFFICIAL_STYLE = ("alphabet_soup_1", "basket_1", "butter_1", "cream_cheese_1", "
 
 
 SIZES = {
-    # results/learn/final_official_style/constant_lr: about 50 minutes on 2 cores, all steps together
+    # results/learn/final_official_style/constant_lr: 49 minutes on 2 cores, all steps together
     "cpu": RecipeSize(anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03, checkpoint_every=500,
                       stage2_schedule="constant", eval_checkpoints=(1500,), ema_decay=0.999,
                       policy={"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
