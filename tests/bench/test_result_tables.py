@@ -7,6 +7,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -89,3 +90,17 @@ def test_placement_slots_assigns_each_object_its_nearest_official_spot():
     assert t["target_slot_counts"] == {"alphabet_soup_1": 1, "butter_1": 2}
     assert [r["shuffled"] for r in t["rows"]] == [False, True, True]
     assert t["target_at_swap_slot"] == 2 and t["exact_swap_permutation"] == 1
+
+
+def test_probe_first_chunk_scores_each_layout_by_the_nearer_mean():
+    probe = _load("benchmarks/probe_first_chunk.py")
+    true = np.array([[1.0, 0.0], [1.2, 0.0], [0.0, 1.0], [0.0, 1.1]])
+    layout = ["a", "a", "b", "b"]
+    seeing = probe.layout_agreement(true * 0.9, true, layout)
+    assert seeing["a"]["nearer_own_layout"] == seeing["b"]["nearer_own_layout"] == 1.0
+    assert seeing["a"]["cosine"] > 0.99
+    blind = probe.layout_agreement(np.array([[0.0, 1.0]] * 4), true, layout)  # heads to b's spot from both
+    assert blind["a"]["nearer_own_layout"] == 0.0 and blind["b"]["nearer_own_layout"] == 1.0
+    assert blind["a"]["cosine"] < 0.01
+    with pytest.raises(ValueError, match="at least two"):
+        probe.layout_agreement(true, true, ["a"] * 4)
