@@ -62,6 +62,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise SystemExit(f"{args.slots}: {len(slots['rows'])} rows, {args.dataset} has {ds.num_episodes} episodes")
     policy = load_policy(args.checkpoint)
     views = {"main": "observation.images.image", "wrist": "observation.images.wrist_image"}
+    missing = [key for key in views.values() if key not in ds.camera_keys]
+    if missing:
+        raise SystemExit(f"{args.dataset}: no camera {missing[0]}")
     state, action = ds.column("observation.state"), ds.column("action")
     horizon = policy.config.action.horizon
     table = {}
@@ -72,9 +75,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             i = lo + k
             if i + horizon > hi:
                 continue
-            missing = [key for key in views.values() if key not in ds.camera_keys]
-            if missing:
-                raise SystemExit(f"{args.dataset}: no camera {missing[0]}")
             images = {v: ds.video_frames(key, ep, [k]) for v, key in views.items()}  # image or video cameras
             obs = ObservationBatch(instructions=[ds.episode_task(ep)], images=images, state=state[i:i + 1],
                                    episode_ids=[f"demo{ep}"], steps=np.array([k]))
