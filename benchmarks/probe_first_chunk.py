@@ -58,8 +58,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     slots = json.loads(Path(args.slots).read_text())
     target = slots["target"]
     ds = LeRobotDataset(args.dataset)
-    if len(slots["rows"]) != ds.num_episodes:
-        raise SystemExit(f"{args.slots}: {len(slots['rows'])} rows, {args.dataset} has {ds.num_episodes} episodes")
+    by_key = {r["key"]: r for r in slots["rows"]}
+    keys = [ds.episodes[ep]["key"] for ep in range(ds.num_episodes)]
+    unknown = [k for k in keys if k not in by_key]
+    if unknown:
+        raise SystemExit(f"{args.slots}: no row for the episode(s) {unknown[:3]} of {args.dataset}")
     policy = load_policy(args.checkpoint)
     views = {"main": "observation.images.image", "wrist": "observation.images.wrist_image"}
     missing = [key for key in views.values() if key not in ds.camera_keys]
@@ -70,7 +73,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     table = {}
     for k in args.frames:
         pred, true, layout = [], [], []
-        for ep, row in enumerate(slots["rows"]):
+        for ep, key in enumerate(keys):
+            row = by_key[key]
             lo, hi = ds.episode_range(ep)
             i = lo + k
             if i + horizon > hi:
