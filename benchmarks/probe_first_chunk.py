@@ -9,6 +9,14 @@ displacement than any other layout's.
 
 A policy that tells the layouts apart on its training frames scores near 1 on every layout; one
 that does not heads to one layout's spot from all of them.
+
+With ``--scenes``, the same question on evaluation scenes the policy never saw: each suite's
+official init states, reset and settled exactly as ``wamcore eval`` does, and the first chunk
+compared with the recorded layout means. libero_object's scenes put the target at its own slot,
+libero_object_swap's at the slot its init state 0 gives it (``swap_state0_slots``).
+
+    .venv/bin/python benchmarks/probe_first_chunk.py CHECKPOINT DATASET SLOTS_JSON --scenes 10 \
+        [--spec EVAL_SPEC_JSON]
 """
 
 from __future__ import annotations
@@ -42,14 +50,62 @@ def layout_agreement(pred: np.ndarray, true: np.ndarray, layout: Sequence[str]) 
     return out
 
 
+def scene_agreement(pred: np.ndarray, means: dict[str, np.ndarray], expected: str) -> dict:
+    """``pred``: (N, 2) first-chunk x-y displacement on N scenes whose layout is ``expected``;
+    ``means``: each layout's mean recorded displacement. How often the prediction is nearer the
+    expected layout's mean than any other's."""
+    pred = np.asarray(pred, float)
+    if expected not in means or len(means) < 2:
+        raise ValueError(f"layout {expected!r}: not among {sorted(means)} (needs two or more)")
+    own = np.linalg.norm(pred - means[expected], axis=1)
+    other = np.min([np.linalg.norm(pred - m, axis=1) for k, m in means.items() if k != expected], axis=0)
+    return {"n": len(pred), "expected": expected, "predicted_mean_xy": pred.mean(0).round(3).tolist(),
+            "nearer_expected_layout": round(float((own < other).mean()), 3)}
+
+
+def probe_scenes(policy, spec_path: str | None, trials: int, means: dict, target: str, slots: dict) -> dict:
+    """First chunk on the first ``trials`` official init states of each suite in the eval spec."""
+    from wamcore.eval.libero_env import LiberoTaskEnv, policy_images, state_vector
+    from wamcore.eval.spec import learn_spec, load_spec
+    from wamcore.protocol import ObservationBatch
+
+    spec = load_spec(spec_path) if spec_path else learn_spec()
+    horizon = policy.config.action.horizon
+    out = {}
+    for suite in spec.suites:
+        slot = slots["swap_state0_slots"][target] if "swap" in suite.name else target
+        for task in suite.tasks:
+            env = LiberoTaskEnv(spec, suite.name, task)
+            pred = []
+            try:
+                for trial in range(min(trials, len(env.init_states))):
+                    obs = env.reset(trial)
+                    (images, _), state = policy_images(obs, spec), state_vector(obs)
+                    batch = ObservationBatch(instructions=[env.instruction],
+                                             images={v: im[None] for v, im in images.items()},
+                                             state=state[None], episode_ids=[f"{suite.name}/{trial}"],
+                                             steps=np.array([0]))
+                    policy.reset([f"{suite.name}/{trial}"])
+                    pred.append(policy.predict(batch)[0, :horizon, :2].sum(0))
+            finally:
+                env.close()
+            out[f"{suite.name}/{task}"] = scene_agreement(np.array(pred), means, f"{target} at {slot}")
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint")
     ap.add_argument("dataset")
     ap.add_argument("slots", help="the JSON of benchmarks/placement_slots.py for this dataset")
     ap.add_argument("--frames", type=int, nargs="+", default=[0, 10, 20])
+    ap.add_argument("--scenes", type=int, default=0, metavar="N",
+                    help="also probe the first N official init states of each suite of the eval spec")
+    ap.add_argument("--spec", help="eval spec JSON for --scenes (default: the learn preset)")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
+    if args.scenes and 0 not in args.frames:
+        args.frames = [0, *args.frames]  # scenes are compared with the recorded frame-0 means
 
     from wamcore.data.lerobot.reader import LeRobotDataset
     from wamcore.policy.runtime import load_policy
@@ -93,9 +149,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         for m, r in rows.items():
             print(f"| {k} | {m} | {r['n']} | {r['recorded_mean_xy']} | {r['predicted_mean_xy']} | {r['cosine']} | "
                   f"{r['nearer_own_layout']} |")
+    report = {"checkpoint": args.checkpoint, "dataset": args.dataset, "frames": table}
+    if args.scenes:
+        first = table[0]
+        means = {m: np.array(r["recorded_mean_xy"]) for m, r in first.items()}
+        report["scenes"] = probe_scenes(policy, args.spec, args.scenes, means, target, slots)
+        print("| scenes | expected layout | n | predicted x-y | nearer expected layout |")
+        print("|---|---|---:|---|---:|")
+        for name, r in report["scenes"].items():
+            print(f"| {name} | {r['expected']} | {r['n']} | {r['predicted_mean_xy']} | {r['nearer_expected_layout']} |")
     if args.out:
-        Path(args.out).write_text(json.dumps({"checkpoint": args.checkpoint, "dataset": args.dataset,
-                                              "frames": table}, indent=1) + "\n")
+        Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     return 0
 
 

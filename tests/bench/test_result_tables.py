@@ -104,3 +104,15 @@ def test_probe_first_chunk_scores_each_layout_by_the_nearer_mean():
     assert blind["a"]["cosine"] < 0.01
     with pytest.raises(ValueError, match="at least two"):
         probe.layout_agreement(true, true, ["a"] * 4)
+
+
+def test_probe_scene_agreement_counts_scenes_nearer_the_expected_layout():
+    probe = _load("benchmarks/probe_first_chunk.py")
+    means = {"a": np.array([1.0, 0.0]), "b": np.array([0.0, 1.0])}
+    pred = np.array([[0.9, 0.1], [0.8, 0.0], [0.1, 0.9], [0.0, 1.2]])
+    r = probe.scene_agreement(pred, means, "a")
+    assert r["nearer_expected_layout"] == 0.5 and r["n"] == 4
+    assert probe.scene_agreement(pred, means, "b")["nearer_expected_layout"] == 0.5
+    assert probe.scene_agreement(pred[:2], means, "a")["nearer_expected_layout"] == 1.0
+    with pytest.raises(ValueError, match="'c'"):
+        probe.scene_agreement(pred, means, "c")

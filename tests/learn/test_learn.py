@@ -167,6 +167,19 @@ def test_slot_shuffling_is_only_for_anchored_objects_and_reaches_the_record_spec
     assert record_spec(RecipeSize()).placements.shuffle == ()  # off unless asked
 
 
+def test_robot_joint_noise_is_bounded_and_reaches_the_record_spec():
+    from wamcore.eval.placements import PlacementSpec
+    from wamcore.learn.recipe import SIZES, RecipeSize, record_spec
+
+    for bad in (-0.01, 0.5):
+        with pytest.raises(ValueError, match="robot_joint_noise"):
+            PlacementSpec(robot_joint_noise=bad)
+        with pytest.raises(ValueError, match="robot_joint_noise"):
+            RecipeSize(robot_joint_noise=bad)
+    assert record_spec(RecipeSize(robot_joint_noise=0.02)).placements.robot_joint_noise == 0.02
+    assert record_spec(SIZES["cpu"]).placements.robot_joint_noise == 0.0  # the measured default keeps state 0's arm
+
+
 def test_a_recipe_with_a_bad_placement_field_fails_before_any_work(tmp_path):
     from wamcore.learn.recipe import SIZES, run_recipe
 

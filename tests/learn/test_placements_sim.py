@@ -118,6 +118,38 @@ def test_the_eval_worker_starts_each_trial_from_its_wide_placement(wide, tmp_pat
     assert distance(spy.first["libero_object/0/0"], spy.first["libero_object/0/1"]) > 0.02
 
 
+class StartSpy(PoseSpy):
+    """PoseSpy that also keeps each episode's first state (end-effector position first)."""
+
+    def __init__(self):
+        super().__init__()
+        self.state = {}
+
+    def predict(self, obs):
+        for eid, st, s in zip(obs.episode_ids, obs.steps, obs.state):
+            if int(st) == 0:
+                self.state[eid] = np.asarray(s, dtype=np.float64)
+        return super().predict(obs)
+
+
+def test_robot_joint_noise_moves_the_arm_start_per_trial_and_leaves_the_objects(wide, tmp_path):
+    still, noisy = StartSpy(), StartSpy()
+    run_eval(still, _spec(3), tmp_path / "still", workers=1, progress=False)
+    run_eval(noisy, _spec(3, WIDE.model_copy(update={"robot_joint_noise": 0.02})), tmp_path / "noisy",
+             workers=1, progress=False)
+    keys = [f"libero_object/0/{i}" for i in range(3)]
+    eef = lambda spy, k: spy.state[k][:3]  # noqa: E731
+    # without noise every trial starts the arm where official state 0 has it
+    assert max(np.linalg.norm(eef(still, k) - eef(still, keys[0])) for k in keys) < 1e-4
+    # with it each trial has its own start, a few millimetres to centimetres away (0.02 rad per joint)
+    moved = [np.linalg.norm(eef(noisy, k) - eef(still, k)) for k in keys]
+    assert all(1e-3 < m < 0.08 for m in moved), moved
+    assert np.linalg.norm(eef(noisy, keys[0]) - eef(noisy, keys[1])) > 1e-3
+    # the noise is drawn after the objects: the same placements as the noise-free recording
+    for k, p in zip(keys, wide["poses"]):
+        assert distance(noisy.first[k], p) < 0.01, k
+
+
 def test_recording_keeps_placements_and_passes_the_heldout_check(wide, tmp_path):
     out = tmp_path / "ds"
     record_dataset(PoseSpy(), _spec(2, cameras=True, max_steps=4), out, options=RecordOptions(keep_failures=True),

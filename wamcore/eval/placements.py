@@ -66,6 +66,11 @@ class PlacementSpec(StrictModel):
     shuffle: tuple[str, ...] = ()
     #: the share of trials that shuffle (each trial draws it); the others keep every slot
     shuffle_fraction: float = Field(default=1.0, ge=0.0, le=1.0)
+    #: 0: every trial starts the arm where official state 0 has it. Else the arm starts at the
+    #: robot's nominal joint pose plus Gaussian noise of this standard deviation (radians) per
+    #: joint, drawn per trial: robosuite's own initialisation noise is 0.02, and libero_object's
+    #: init states spread 0.018-0.021 per joint (libero_object_swap's all start at the nominal pose)
+    robot_joint_noise: float = Field(default=0.0, ge=0.0, le=0.2)
 
     @model_validator(mode="after")
     def _shuffle_is_anchored(self) -> "PlacementSpec":
@@ -87,6 +92,15 @@ def _domain(env: Any) -> Any:
         if cand is not None and hasattr(cand, "objects_dict") and hasattr(cand, "sim"):
             return cand
     raise TypeError(f"expected a LIBERO env with objects_dict and sim, got {type(env).__name__}")
+
+
+def _arm_joints(env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos addresses, nominal joint positions) of the scene's single robot arm."""
+    robots = getattr(_domain(env), "robots", None)
+    if not robots or len(robots) != 1:
+        raise ValueError("placements.robot_joint_noise: needs a scene with exactly one robot")
+    robot = robots[0]
+    return np.asarray(robot._ref_joint_pos_indexes, dtype=int), np.asarray(robot.init_qpos, dtype=np.float64)
 
 
 def movable_objects(env: Any) -> dict[str, int]:
@@ -198,6 +212,7 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
     sim.forward()
     radius = {n: r * spec.footprint_scale for n, r in _footprints(env, objects).items()}
     order = [n for n in objects if n in spec.anchored] + [n for n in objects if n not in spec.anchored]
+    arm = _arm_joints(env) if spec.robot_joint_noise > 0 else None
     out = []
     for trial in range(trials):
         rng = placement_rng(spec, task, trial)
@@ -227,6 +242,9 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
                 q[a + 3:a + 7] = _rotate_z(q[a + 3:a + 7], yaw)
             if not ok:
                 continue
+            if arm is not None:  # drawn after the objects, so their placements match a noise-free recording's
+                idx, nominal = arm
+                q[idx] = nominal + rng.normal(0.0, spec.robot_joint_noise, size=len(idx))
             state[1 + nq:] = 0.0  # at rest
             sim.set_state_from_flattened(state)
             sim.forward()

@@ -58,6 +58,9 @@ class RecipeSize(StrictModel):
     #: roams over the scene's slots), in a share ``shuffle_fraction`` of the demonstrations
     shuffle: tuple[str, ...] = ()
     shuffle_fraction: float = Field(default=1.0, ge=0.0, le=1.0)
+    #: the arm's start: 0 keeps official state 0's pose in every demonstration; else nominal
+    #: joints plus Gaussian noise of this spread (radians; robosuite's own is 0.02)
+    robot_joint_noise: float = Field(default=0.0, ge=0.0, le=0.2)
     #: noise injection while recording (recovery data): Gaussian spread added to every executed
     #: action, per dimension; the recorded action stays the scripted policy's clean one (None: off)
     record_noise: tuple[float, ...] | None = None
@@ -127,7 +130,8 @@ def record_spec(size: RecipeSize):
                     policy_image_size=size.image_size, hard_reset=False,
                     placements=PlacementSpec(seed=size.placement_seed, anchored=size.anchored,
                                              yaw_range=size.yaw_range, jitter=size.jitter,
-                                             shuffle=size.shuffle, shuffle_fraction=size.shuffle_fraction))
+                                             shuffle=size.shuffle, shuffle_fraction=size.shuffle_fraction,
+                                             robot_joint_noise=size.robot_joint_noise))
 
 
 def own_spec(size: RecipeSize):
