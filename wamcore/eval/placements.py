@@ -242,7 +242,8 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
                 q[a + 3:a + 7] = _rotate_z(q[a + 3:a + 7], yaw)
             if not ok:
                 continue
-            if arm is not None:  # drawn after the objects, so their placements match a noise-free recording's
+            if arm is not None:  # drawn after the objects: unless the contact check then rejects the try,
+                # the objects are placed as a noise-free recording places them
                 idx, nominal = arm
                 q[idx] = nominal + rng.normal(0.0, spec.robot_joint_noise, size=len(idx))
             state[1 + nq:] = 0.0  # at rest
