@@ -42,12 +42,17 @@ def layout_agreement(pred: np.ndarray, true: np.ndarray, layout: Sequence[str]) 
     for m in names:
         s = layout == m
         cos = (pred[s] * true[s]).sum(1) / (np.linalg.norm(pred[s], axis=1) * np.linalg.norm(true[s], axis=1) + 1e-9)
-        own = np.linalg.norm(pred[s] - means[m], axis=1)
-        other = np.min([np.linalg.norm(pred[s] - means[o], axis=1) for o in names if o != m], axis=0)
         out[m] = {"n": int(s.sum()), "recorded_mean_xy": means[m].round(3).tolist(),
                   "predicted_mean_xy": pred[s].mean(0).round(3).tolist(), "cosine": round(float(cos.mean()), 3),
-                  "nearer_own_layout": round(float((own < other).mean()), 3)}
+                  "nearer_own_layout": _nearer(pred[s], means, m)}
     return out
+
+
+def _nearer(pred: np.ndarray, means: dict[str, np.ndarray], expected: str) -> float:
+    """Share of the rows of ``pred`` nearer ``means[expected]`` than every other layout's mean."""
+    own = np.linalg.norm(pred - means[expected], axis=1)
+    other = np.min([np.linalg.norm(pred - m, axis=1) for k, m in means.items() if k != expected], axis=0)
+    return round(float((own < other).mean()), 3)
 
 
 def scene_agreement(pred: np.ndarray, means: dict[str, np.ndarray], expected: str) -> dict:
@@ -57,10 +62,8 @@ def scene_agreement(pred: np.ndarray, means: dict[str, np.ndarray], expected: st
     pred = np.asarray(pred, float)
     if expected not in means or len(means) < 2:
         raise ValueError(f"layout {expected!r}: not among {sorted(means)} (needs two or more)")
-    own = np.linalg.norm(pred - means[expected], axis=1)
-    other = np.min([np.linalg.norm(pred - m, axis=1) for k, m in means.items() if k != expected], axis=0)
     return {"n": len(pred), "expected": expected, "predicted_mean_xy": pred.mean(0).round(3).tolist(),
-            "nearer_expected_layout": round(float((own < other).mean()), 3)}
+            "nearer_expected_layout": _nearer(pred, means, expected)}
 
 
 def probe_scenes(policy, spec_path: str | None, trials: int, means: dict, target: str, slots: dict) -> dict:
@@ -135,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             i = lo + k
             if i + horizon > hi:
                 continue
-            images = {v: ds.video_frames(key, ep, [k]) for v, key in views.items()}  # image or video cameras
+            images = {v: ds.video_frames(cam, ep, [k]) for v, cam in views.items()}  # image or video cameras
             obs = ObservationBatch(instructions=[ds.episode_task(ep)], images=images, state=state[i:i + 1],
                                    episode_ids=[f"demo{ep}"], steps=np.array([k]))
             policy.reset([f"demo{ep}"])
