@@ -165,6 +165,12 @@ def test_slot_shuffling_is_only_for_anchored_objects_and_reaches_the_record_spec
     p = record_spec(size).placements
     assert p.shuffle == ("milk_1", "butter_1") and p.shuffle_fraction == 0.25
     assert record_spec(RecipeSize()).placements.shuffle == ()  # off unless asked
+    with pytest.raises(ValueError, match=r"placements.shuffle_derange: needs at least two objects"):
+        PlacementSpec(anchored=("milk_1",), shuffle=("milk_1",), shuffle_derange=True)
+    with pytest.raises(ValueError, match="shuffle_derange"):
+        record_spec(RecipeSize(anchored=("milk_1",), shuffle=("milk_1",), shuffle_derange=True))
+    assert record_spec(size.model_copy(update={"shuffle_derange": True})).placements.shuffle_derange
+    assert not record_spec(size).placements.shuffle_derange  # a plain permutation unless asked
 
 
 def test_robot_joint_noise_is_bounded_and_reaches_the_record_spec():

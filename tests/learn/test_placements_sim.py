@@ -11,7 +11,7 @@ import pytest
 
 from wamcore.data.lerobot import LeRobotDataset
 from wamcore.eval.heldout import check_heldout, describe, official_spec
-from wamcore.eval.placements import PlacementSpec, coincidences, distance, recorded_placements
+from wamcore.eval.placements import PlacementSpec, coincidences, distance, placement_rng, recorded_placements
 from wamcore.eval.record import RecordOptions, record_dataset
 from wamcore.eval.runner import run_eval
 from wamcore.eval.spec import EvalSpec, SuiteSpec
@@ -85,6 +85,30 @@ def test_shuffled_slots_put_each_object_of_the_group_at_another_ones_official_sp
     none = describe(_spec(8, spec.model_copy(update={"shuffle_fraction": 0.0})), "libero_object", 0)["poses"]
     for p in none:
         assert all(max(abs(p[n][i] - ref[n][i]) for i in (0, 1)) <= spec.jitter + 1e-6 for n in group)
+
+
+def test_shuffle_derange_moves_every_object_of_the_group_off_its_own_slot(official):
+    ref = official["libero_object"][0]
+
+    def slots(spec, n):
+        out = []
+        for p in describe(_spec(n, spec), "libero_object", 0)["poses"]:
+            out.append({m: next(o for o in spec.shuffle if max(abs(p[m][i] - ref[o][i]) for i in (0, 1))
+                                <= spec.jitter + 1e-6) for m in spec.shuffle})
+        return out
+
+    for group in (("alphabet_soup_1", "butter_1"), ("alphabet_soup_1", "butter_1", "milk_1")):
+        spec = WIDE.model_copy(update={"anchored": ("basket_1", *group), "shuffle": group, "yaw_range": 0.0,
+                                       "shuffle_derange": True})
+        for s in slots(spec, 6):
+            assert all(s[m] != m for m in group), s  # every object on another one's slot
+            assert sorted(s.values()) == sorted(group)
+    # with half the trials shuffling, the two-object layouts split by the per-trial draw alone
+    spec = WIDE.model_copy(update={"anchored": ("basket_1", *group[:2]), "shuffle": group[:2], "yaw_range": 0.0,
+                                   "shuffle_derange": True, "shuffle_fraction": 0.5})
+    swapped = [s["alphabet_soup_1"] == "butter_1" for s in slots(spec, 12)]
+    rngs = [placement_rng(spec, 0, t).uniform() < 0.5 for t in range(12)]
+    assert swapped == rngs and 0 < sum(swapped) < 12
 
 
 class PoseSpy:

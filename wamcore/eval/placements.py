@@ -12,7 +12,8 @@ come from the task's official init state 0. Objects named in ``anchored`` stay w
 of their official state-0 position (the basket, say), the others roam. Objects named in
 ``shuffle`` (a subset of ``anchored``) trade official slots: in a trial that shuffles (a fraction
 ``shuffle_fraction`` of them, drawn per trial), each takes the state-0 position of another object
-of the group under a uniform random permutation, so the target is seen at every slot of the scene.
+of the group under a uniform random permutation, so the target is seen at every slot of the scene
+(``shuffle_derange``: a uniform derangement, every object of the group off its own slot).
 
 A placement is described by each movable object's world x, y, z and yaw (radians): pre-settle,
 as set in the state. :func:`coincidences` compares those with the official init states of the
@@ -66,6 +67,9 @@ class PlacementSpec(StrictModel):
     shuffle: tuple[str, ...] = ()
     #: the share of trials that shuffle (each trial draws it); the others keep every slot
     shuffle_fraction: float = Field(default=1.0, ge=0.0, le=1.0)
+    #: a trial that shuffles moves every object of the group off its own slot (a derangement;
+    #: with two objects, the swap), so ``shuffle_fraction`` is the share of trials in a changed layout
+    shuffle_derange: bool = False
     #: 0: every trial starts the arm where official state 0 has it. Else the arm starts at the
     #: robot's nominal joint pose plus Gaussian noise of this standard deviation (radians) per
     #: joint, drawn per trial: robosuite's own initialisation noise is 0.02, and libero_object's
@@ -80,6 +84,9 @@ class PlacementSpec(StrictModel):
                              "have an official slot to trade")
         if len(set(self.shuffle)) != len(self.shuffle):
             raise ValueError(f"placements.shuffle: {list(self.shuffle)} names an object twice")
+        if self.shuffle_derange and len(self.shuffle) < 2:
+            raise ValueError(f"placements.shuffle_derange: needs at least two objects in placements.shuffle to move "
+                             f"each off its slot, got {list(self.shuffle)}")
         return self
 
 
@@ -221,7 +228,10 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
             slot = {n: n for n in objects}  # whose official state-0 position each object takes
             if shuffles:  # a fresh permutation per try: some cannot fit (a wide object in a tight slot)
                 group = sorted(spec.shuffle)
-                slot.update(zip(group, (group[i] for i in rng.permutation(len(group)))))
+                perm = rng.permutation(len(group))
+                while spec.shuffle_derange and (perm == np.arange(len(group))).any():
+                    perm = rng.permutation(len(group))  # rejection: about e tries; stays on the tagged stream
+                slot.update(zip(group, (group[i] for i in perm)))
             state = base.copy()
             q = state[1:1 + nq]
             placed: dict[str, np.ndarray] = {}

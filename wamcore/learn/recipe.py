@@ -58,6 +58,9 @@ class RecipeSize(StrictModel):
     #: roams over the scene's slots), in a share ``shuffle_fraction`` of the demonstrations
     shuffle: tuple[str, ...] = ()
     shuffle_fraction: float = Field(default=1.0, ge=0.0, le=1.0)
+    #: every shuffled demonstration moves each object of ``shuffle`` off its own slot (with two
+    #: objects: they trade), so ``shuffle_fraction`` is the share in the changed layout
+    shuffle_derange: bool = False
     #: the arm's start: 0 keeps official state 0's pose in every demonstration; else nominal
     #: joints plus Gaussian noise of this spread (radians; robosuite's own is 0.02)
     robot_joint_noise: float = Field(default=0.0, ge=0.0, le=0.2)
@@ -131,6 +134,7 @@ def record_spec(size: RecipeSize):
                     placements=PlacementSpec(seed=size.placement_seed, anchored=size.anchored,
                                              yaw_range=size.yaw_range, jitter=size.jitter,
                                              shuffle=size.shuffle, shuffle_fraction=size.shuffle_fraction,
+                                             shuffle_derange=size.shuffle_derange,
                                              robot_joint_noise=size.robot_joint_noise))
 
 
