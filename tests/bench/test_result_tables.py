@@ -116,3 +116,15 @@ def test_probe_scene_agreement_counts_scenes_nearer_the_expected_layout():
     assert probe.scene_agreement(pred[:2], means, "a")["nearer_expected_layout"] == 1.0
     with pytest.raises(ValueError, match="'c'"):
         probe.scene_agreement(pred, means, "c")
+
+
+def test_layout_probe_reads_a_layout_that_is_there_and_not_one_that_is_not():
+    probe = _load("benchmarks/layout_probe.py")
+    rng = np.random.default_rng(0)
+    y_ep = np.repeat([False, True], 20)
+    groups = np.repeat(np.arange(40), 2)  # two frames per episode: folds must keep them together
+    x = rng.normal(size=(80, 20))
+    x[:, 7] += np.where(np.repeat(y_ep, 2), 3.0, -3.0)  # one feature carries the layout
+    assert probe.cv_accuracy(x, np.repeat(y_ep, 2), groups, 1.0, folds=10) >= 0.95
+    chance = probe.cv_accuracy(x, np.repeat(rng.permutation(y_ep), 2), groups, 1.0, folds=10)
+    assert 0.2 < chance < 0.8
