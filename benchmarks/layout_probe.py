@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from safetensors.numpy import load_file
 
 ALPHAS = (1.0, 1e2, 1e4)
 
@@ -37,18 +36,27 @@ def cv_accuracy(x: np.ndarray, y: np.ndarray, groups: np.ndarray, alpha: float, 
 
 
 def _features(run: Path, episodes: int, frames: int) -> np.ndarray:
+    """Frames 0..frames-1 of every episode from RUN's feature cache, read through FeatureCache."""
+    from safetensors import safe_open
+
+    from wamcore.vision.cache import FeatureCache
+
     folders = [p for p in (run / "feature_cache").glob("*/*") if p.is_dir()]
     if len(folders) != 1:
         raise SystemExit(f"{run / 'feature_cache'}: expected one cached feature set, found {len(folders)}")
+    shard = next(folders[0].glob("episode_*.safetensors"), None)
+    if shard is None:
+        raise SystemExit(f"{folders[0]}: no cached episode")
+    with safe_open(str(shard), framework="pt") as f:
+        dataset_id = (f.metadata() or {}).get("dataset_id", "")
+    cache = FeatureCache(run / "feature_cache", dataset_id, folders[0].parent.name)
     out = []
     for ep in range(episodes):
-        d = load_file(str(folders[0] / f"episode_{ep:06d}.safetensors"))
-        pos = {int(f): i for i, f in enumerate(d["frame_index"])}
-        missing = [f for f in range(frames) if f not in pos]
-        if missing:
-            raise SystemExit(f"{folders[0]}: episode {ep} has no cached features for frames {missing}")
-        out.append(np.stack([d["features"][pos[f]].reshape(-1) for f in range(frames)]))
-    return np.concatenate(out).astype(np.float32)
+        feats = cache.get(ep, list(range(frames)))
+        if feats is None:
+            raise SystemExit(f"{cache.folder}: episode {ep} lacks cached features for frames 0..{frames - 1}")
+        out.append(feats.reshape(frames, -1).float().numpy())
+    return np.concatenate(out)
 
 
 def main(argv: list[str] | None = None) -> int:
