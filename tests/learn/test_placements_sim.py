@@ -104,7 +104,8 @@ def test_shuffle_derange_moves_every_object_of_the_group_off_its_own_slot(offici
             assert all(s[m] != m for m in group), s  # every object on another one's slot
             assert sorted(s.values()) == sorted(group)
     # with half the trials shuffling, the two-object layouts split by the per-trial draw alone
-    spec = WIDE.model_copy(update={"anchored": ("basket_1", *group[:2]), "shuffle": group[:2], "yaw_range": 0.0,
+    pair = ("alphabet_soup_1", "butter_1")
+    spec = WIDE.model_copy(update={"anchored": ("basket_1", *pair), "shuffle": pair, "yaw_range": 0.0,
                                    "shuffle_derange": True, "shuffle_fraction": 0.5})
     swapped = [s["alphabet_soup_1"] == "butter_1" for s in slots(spec, 12)]
     rngs = [placement_rng(spec, 0, t).uniform() < 0.5 for t in range(12)]
