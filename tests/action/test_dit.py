@@ -282,3 +282,32 @@ def test_action_weights_are_checked_against_the_action_dim():
         Stage2LossSpec(action_weights=(1, -1, 1, 1, 1, 1, 1))
     with pytest.raises(ValueError, match="not all 0"):
         Stage2LossSpec(action_weights=(0,) * 7)
+
+
+def test_visual_standardize_feeds_the_standardised_tokens_and_floors_the_spread():
+    spec = _spec(visual_standardize=True, visual_std_floor=0.25)
+    plain = FlowDiTExpert(_spec()).eval()
+    _randomise(plain)
+    std_expert = FlowDiTExpert(spec).eval()
+    std_expert.load_state_dict({**plain.state_dict(), "visual_mean": std_expert.visual_mean,
+                                "visual_std": std_expert.visual_std})
+    ctx, vis, state = _inputs(spec)
+    g = torch.Generator().manual_seed(3)
+    mean = torch.randn(vis.shape[1:], generator=g)
+    std = torch.rand(vis.shape[1:], generator=g) + 0.01  # some below the floor
+    std_expert.set_visual_statistics(mean, std)
+    torch.testing.assert_close(std_expert.visual_std, std.clamp_min(0.25))
+    noise = torch.randn(2, 10, 7, generator=g)
+    want = plain.sample(ctx, (vis - mean) / std.clamp_min(0.25), state, noise=noise)
+    torch.testing.assert_close(std_expert.sample(ctx, vis, state, noise=noise), want)
+    torch.testing.assert_close(std_expert.sample(ctx, vis, state, noise=noise, fast=False), want, atol=1e-5, rtol=1e-5)
+    assert {"visual_mean", "visual_std"} <= set(std_expert.state_dict())  # saved with the weights
+    assert "visual_mean" not in plain.state_dict()
+    with pytest.raises(ValueError, match=r"visual mean must have shape \(32, 32\)"):
+        std_expert.set_visual_statistics(mean[:4], std)
+    with pytest.raises(ValueError, match="non-finite"):
+        std_expert.set_visual_statistics(mean, std * float("nan"))
+    with pytest.raises(ValueError, match="expert.visual_standardize is false"):
+        plain.set_visual_statistics(mean, std)
+    with pytest.raises(ValueError, match="visual_std_floor"):
+        _spec(visual_standardize=True, visual_std_floor=0.0)

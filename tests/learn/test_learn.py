@@ -707,8 +707,13 @@ def test_the_default_recipe_size_is_the_measured_one():
     mine = run_config(out, SIZES["cpu"]).model_dump(mode="json")
     as_run = run_config(out, RecipeSize.model_validate(json.loads((measured / "size.json").read_text())),
                         overrides=recipe["overrides"]).model_dump(mode="json")
+    from wamcore.train.loop import config_changes
+
     for section in ("policy", "data", "stage1", "stage2"):
-        assert mine[section] == saved[section] == as_run[section], section
+        # fields added since it ran compare at the value it was trained with
+        key = "train" if section.startswith("stage") else section
+        assert config_changes({key: saved[section]}, {key: mine[section]}) == {}, section
+        assert mine[section] == as_run[section], section
     assert recipe["backbone"] == "qwen3vl"
 
 

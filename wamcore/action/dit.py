@@ -91,6 +91,10 @@ class FlowDiTExpert(nn.Module):
         self.stream_embed = nn.Parameter(torch.randn(2, d) * 0.02)  # [context, visual]
         self.context_norm = nn.LayerNorm(d)
         self.visual_norm = nn.LayerNorm(d)
+        if spec.visual_standardize:  # set from the training data (set_visual_statistics), saved with the weights
+            shape = (spec.visual_frames * spec.num_visual_tokens, spec.feature_dim)
+            self.register_buffer("visual_mean", torch.zeros(shape))
+            self.register_buffer("visual_std", torch.ones(shape))
         self.blocks = nn.ModuleList(
             _DiTBlock(spec.block_kind(i), d, spec.heads, spec.mlp_ratio) for i in range(spec.layers)
         )
@@ -102,6 +106,23 @@ class FlowDiTExpert(nn.Module):
             nn.init.zeros_(lin.bias)
 
     # ------------------------------------------------------------------ conditioning
+
+    def set_visual_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Per token and channel statistics of the visual tokens ([h_t, h_hat, extra views], as
+        the expert reads them) over training data; ``std`` is floored at ``visual_std_floor``."""
+        s = self.spec
+        if not s.visual_standardize:
+            raise ValueError("expert.visual_standardize is false: this expert keeps no visual statistics")
+        want = tuple(self.visual_mean.shape)
+        for name, t in (("mean", mean), ("std", std)):
+            if tuple(t.shape) != want:
+                raise ValueError(f"visual {name} must have shape {want} (expert.visual_frames x "
+                                 f"expert.num_visual_tokens, expert.feature_dim), got {tuple(t.shape)}")
+            if not torch.isfinite(t).all():
+                raise ValueError(f"visual {name} has non-finite entries")
+        with torch.no_grad():
+            self.visual_mean.copy_(mean)
+            self.visual_std.copy_(std.clamp_min(s.visual_std_floor))
 
     def _check_condition(self, context, visual, state, context_mask):
         s = self.spec
@@ -138,6 +159,8 @@ class FlowDiTExpert(nn.Module):
         s = self.spec
         k = s.num_visual_tokens
         dt = self.context_in.weight.dtype
+        if s.visual_standardize:
+            visual = (visual.float() - self.visual_mean) / self.visual_std
         ctx = self.context_norm(self.context_in(context.to(dt)) + self.stream_embed[0])
         frames = self.frame_embed.repeat_interleave(k, dim=0).unsqueeze(0)  # (1, F K, d)
         vis = (self.visual_in(visual.to(dt)) + self.visual_pos.repeat(1, s.visual_frames, 1) + frames

@@ -49,6 +49,13 @@ class FlowExpertSpec(StrictModel):
     time_beta_alpha: PositiveFloat = 1.5
     time_beta_beta: PositiveFloat = 1.0
     condition_routing: Literal["alternate", "concat"] = "alternate"
+    #: the visual tokens are standardised per token and channel by the training set's
+    #: statistics (saved with the weights) before the expert projects them: what is constant
+    #: over the data (table, walls) goes to zero and what varies (objects, arm) gets unit scale
+    visual_standardize: bool = False
+    #: smallest standard deviation a standardised entry is divided by (features are LayerNorm'd,
+    #: about unit scale): an entry that never varies is not blown up from rounding noise
+    visual_std_floor: PositiveFloat = 0.1
 
     @model_validator(mode="after")
     def _consistent(self) -> "FlowExpertSpec":

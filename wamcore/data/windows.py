@@ -181,6 +181,10 @@ class ChunkWindowDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self._t)
 
+    def frame_indices(self) -> np.ndarray:
+        """The frame t of every sample, in sample order."""
+        return self._t
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         c, ds = self.config, self.ds
         ep, t = int(self._ep[i]), int(self._t[i])
@@ -256,6 +260,10 @@ class FramePairDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self._t)
 
+    def frame_indices(self) -> np.ndarray:
+        """The frame t of every pair, in sample order."""
+        return self._t
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         ds = self.ds
         ep, t = int(self._ep[i]), int(self._t[i])
@@ -282,6 +290,31 @@ class FramePairDataset(torch.utils.data.Dataset):
             "episode_index": ep,
             "frame_index": t,
         }
+
+
+class StartOversampled(torch.utils.data.Dataset):
+    """``dataset`` with every sample at a frame t < ``start_frames`` listed ``start_weight`` times
+    (an epoch then draws each of them that many times as often as the others)."""
+
+    def __init__(self, dataset: torch.utils.data.Dataset, start_frames: int, start_weight: int,
+                 field: str = "sampling"):
+        frame_indices = getattr(dataset, "frame_indices", None)
+        if frame_indices is None:
+            raise WindowConfigError(f"{field}.start_frames: {type(dataset).__name__} does not say which frame "
+                                    "each sample is at (no frame_indices())")
+        if start_frames < 1 or start_weight < 1:
+            raise WindowConfigError(f"{field}: start_frames={start_frames} and start_weight={start_weight} "
+                                    "must both be positive")
+        t = np.asarray(frame_indices())
+        early = t < start_frames
+        self.dataset = dataset
+        self.index = np.repeat(np.arange(len(t), dtype=np.int64), np.where(early, start_weight, 1))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.dataset[int(self.index[i])]
 
 
 def collate(batch: Sequence[Mapping[str, Any]]) -> dict[str, Any]:

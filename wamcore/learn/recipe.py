@@ -100,6 +100,10 @@ class RecipeSize(StrictModel):
     video_fps: PositiveInt = 5
     #: overrides of the cpu policy preset (sections merge), e.g. {"expert": {"layers": 6}}
     policy: dict[str, Any] = Field(default_factory=dict)
+    #: stage 2 draws the samples at an episode's first ``stage2_start_frames`` frames
+    #: ``stage2_start_weight`` times as often as the rest (``stage2.sampling``; 0: uniform)
+    stage2_start_frames: int = Field(default=0, ge=0)
+    stage2_start_weight: PositiveInt = 1
     #: stage 2's EMA of the weights (``stage2.ema.decay``; None: off), which evaluation then uses
     ema_decay: float | None = Field(default=None, gt=0.0, lt=1.0)
 
@@ -186,6 +190,7 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
                    "optim": {**optim, "schedule": size.stage2_schedule,
                              "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
                    "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}"),
+                   "sampling": {"start_frames": size.stage2_start_frames, "start_weight": size.stage2_start_weight},
                    **({"ema": {"decay": size.ema_decay}} if size.ema_decay is not None else {})},
     }, overrides)
 

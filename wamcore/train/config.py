@@ -78,6 +78,21 @@ class AugmentSpec(StrictModel):
         return self.random_shift > 0 or self.color_jitter > 0
 
 
+class SamplingSpec(StrictModel):
+    """How often a step draws each training sample. Uniform by default; ``start_frames`` > 0 draws
+    the samples at an episode's first frames ``start_weight`` times as often as the rest: where
+    the layout decides which way the arm heads, and later frames' state already says it."""
+
+    #: samples whose frame index t is below this count (0: uniform sampling)
+    start_frames: NonNegativeInt = 0
+    #: how many times each such sample appears in an epoch (1: uniform sampling)
+    start_weight: PositiveInt = 1
+
+    @property
+    def enabled(self) -> bool:
+        return self.start_frames > 0 and self.start_weight > 1
+
+
 class EmaSpec(StrictModel):
     """An exponential moving average of the trainable weights, saved in every checkpoint
     (``ema.safetensors``) and used by evaluation, serving and export where the checkpoint has
@@ -132,6 +147,7 @@ class TrainSpec(StrictModel):
     allow_config_change: bool = False
     health: HealthSpec = HealthSpec()
     augment: AugmentSpec = AugmentSpec()
+    sampling: SamplingSpec = SamplingSpec()
     ema: EmaSpec = EmaSpec()
     #: experiment tracking besides metrics.jsonl: any of jsonl, tensorboard, wandb (pip install 'wamcore[tracking]')
     log: tuple[Literal["jsonl", "tensorboard", "wandb"], ...] = ("jsonl",)

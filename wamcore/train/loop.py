@@ -23,7 +23,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
-from wamcore.data.windows import collate
+from wamcore.data.windows import StartOversampled, collate
 from wamcore.io import append_jsonl, atomic_write_json, atomic_write_text, library_versions
 from wamcore.policy.config import RENAMED_LOSS_KEYS, ConfigError
 from wamcore.train import distributed as D
@@ -169,6 +169,11 @@ RESUME_FREE |= RESUME_FREE_FIELDS  # experiment tracking (wamcore.train.tracking
 RENAMED_FIELDS = {f"policy.loss.{old}": f"policy.loss.{new}" for old, new in RENAMED_LOSS_KEYS.items()}
 
 
+#: dotted field -> the value a checkpoint saved before the field existed was trained with
+ADDED_FIELDS = {"train.sampling.start_frames": 0, "train.sampling.start_weight": 1,
+                "policy.expert.visual_standardize": False, "policy.expert.visual_std_floor": 0.1}
+
+
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     if isinstance(d, dict):
         out: dict[str, Any] = {}
@@ -190,6 +195,7 @@ def config_changes(saved: dict, current: dict) -> dict[str, list]:
     saved under its old name compares under its new one)."""
     a, b = _flatten(saved), _flatten(current)
     a = {RENAMED_FIELDS.get(k, k): v for k, v in a.items()}
+    a = {**{k: v for k, v in ADDED_FIELDS.items() if k in b}, **a}
     return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if k not in RESUME_FREE and a.get(k) != b.get(k)}
 
 
@@ -226,6 +232,9 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
     torch.manual_seed(spec.seed)
     model = runner.build(run, spec).to(info.device)
     train_ds, _ = runner.datasets(run)
+    if spec.sampling.enabled:
+        train_ds = StartOversampled(train_ds, spec.sampling.start_frames, spec.sampling.start_weight,
+                                    field=f"{runner.kind}.sampling")
     configs = _configs(run, runner, spec)
     groups = runner.optimizer_groups(model, spec)
     names = {id(p): n for n, p in model.named_parameters()}

@@ -383,6 +383,27 @@ def augment_batch(s2: Stage2Batch, aug, shift_u: torch.Tensor, jitter_u: torch.T
     return replace(s2, obs=replace(s2.obs, images=images), future_image=future)
 
 
+@torch.no_grad()
+def fit_visual_statistics(policy: WorldActionPolicy, dataset, max_samples: int = 512, batch_size: int = 64) -> None:
+    """``expert.visual_standardize``'s statistics from evenly spaced samples of ``dataset``: the
+    visual tokens as the expert reads them, with the main view's h_t in the h_hat slot (h_hat
+    predicts a main-view frame; the subgoal ablation's zeros stay zeros)."""
+    from wamcore.data.windows import collate
+
+    idx = _even(len(dataset), max_samples)
+    total = total_sq = None
+    for lo in range(0, len(idx), batch_size):
+        images = collate([dataset[i] for i in idx[lo : lo + batch_size]])["images"]
+        h_t = policy.encoder(images[MAIN_VIEW])
+        extra = [policy.encoder(images[v]) for v in policy.config.expert_views]
+        v = policy.expert_visual(h_t, h_t, extra).double()
+        total = v.sum(0) if total is None else total + v.sum(0)
+        total_sq = v.pow(2).sum(0) if total_sq is None else total_sq + v.pow(2).sum(0)
+    mean = total / len(idx)
+    std = (total_sq / len(idx) - mean.pow(2)).clamp_min(0).sqrt()
+    policy.expert.set_visual_statistics(mean.float(), std.float())
+
+
 class Stage2Runner:
     kind = "stage2"
 
@@ -425,6 +446,8 @@ class Stage2Runner:
         self._datasets = (make(train_eps), make(val_eps) if val_eps else None)
         self._val_eps = val_eps
         self._augment = spec.augment
+        if run.policy.expert.visual_standardize:  # a resume then loads the saved statistics over these
+            fit_visual_statistics(policy, self._datasets[0])
         return policy
 
     def health(self, model: WorldActionPolicy, step: int, spec: TrainSpec):

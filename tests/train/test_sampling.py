@@ -1,0 +1,79 @@
+"""``stage2.sampling``: the samples at an episode's first frames drawn ``start_weight`` times as
+often, in both stages' datasets and in the batches training draws; off unless configured, saved
+with the run, and a setting that cannot apply is an error naming the field."""
+
+from collections import Counter
+
+import numpy as np
+import pydantic
+import pytest
+
+from wamcore.data.lerobot import LeRobotDataset
+from wamcore.data.windows import ChunkWindowDataset, FramePairDataset, StartOversampled, WindowConfigError
+from wamcore.train.config import SamplingSpec
+from wamcore.train.loop import batch_indices
+from wamcore.train.stages import Stage2Runner
+
+
+@pytest.mark.parametrize("kind", ["windows", "pairs"])
+def test_each_start_sample_is_listed_start_weight_times(synthetic_dataset, kind):
+    ds = LeRobotDataset(synthetic_dataset)
+    base = (ChunkWindowDataset(ds, horizon=4, delta=3) if kind == "windows" else FramePairDataset(ds, delta=3))
+    wrapped = StartOversampled(base, start_frames=5, start_weight=3)
+    t = base.frame_indices()
+    counts = Counter(wrapped.index.tolist())
+    assert sorted(counts) == list(range(len(base)))  # nothing dropped
+    assert all(counts[i] == (3 if t[i] < 5 else 1) for i in range(len(base)))
+    assert len(wrapped) == len(base) + 2 * int((t < 5).sum())
+    j = int(np.nonzero(wrapped.index == 7)[0][0])
+    a, b = wrapped[j], base[7]
+    assert a["instruction"] == b["instruction"] and a["state"].equal(b["state"])
+
+
+def test_an_epoch_of_batches_draws_the_start_frames_that_much_more_often(synthetic_dataset):
+    base = ChunkWindowDataset(LeRobotDataset(synthetic_dataset), horizon=4, delta=3)
+    wrapped = StartOversampled(base, start_frames=4, start_weight=5)
+    per_step = 6
+    steps = len(wrapped) // per_step
+    drawn = [wrapped.index[i] for s in range(steps) for i in batch_indices(s, len(wrapped), per_step, seed=0)]
+    t = base.frame_indices()[np.array(drawn)]
+    n_early, n_late = int((base.frame_indices() < 4).sum()), int((base.frame_indices() >= 4).sum())
+    per_early = (t < 4).sum() / n_early
+    per_late = (t >= 4).sum() / n_late
+    assert per_early == pytest.approx(5 * per_late, rel=0.05)
+
+
+def test_sampling_changes_training_only_when_configured(synthetic_dataset, run_factory, tmp_path):
+    import json
+
+    from wamcore.train.loop import train
+
+    plain = train(run_factory(synthetic_dataset, tmp_path / "a"), Stage2Runner(), progress=False).last_metrics
+    same = train(run_factory(synthetic_dataset, tmp_path / "b", stage2={"sampling": {"start_frames": 6}}),
+                 Stage2Runner(), progress=False).last_metrics  # weight 1: uniform
+    start = run_factory(synthetic_dataset, tmp_path / "c", stage2={"sampling": {"start_frames": 6, "start_weight": 4}})
+    weighted = train(start, Stage2Runner(), progress=False).last_metrics
+    assert same["loss"] == plain["loss"]
+    assert weighted["loss"] != plain["loss"]
+    saved = json.loads((tmp_path / "c" / "stage2" / "run_config.json").read_text())
+    assert saved["stage2"]["sampling"] == {"start_frames": 6, "start_weight": 4}
+
+
+def test_a_setting_that_cannot_apply_is_an_error_naming_the_field(synthetic_dataset):
+    with pytest.raises(pydantic.ValidationError, match="start_weight"):
+        SamplingSpec(start_frames=4, start_weight=0)
+    with pytest.raises(pydantic.ValidationError, match="start_frames"):
+        SamplingSpec(start_frames=-1)
+    with pytest.raises(WindowConfigError, match=r"stage2.sampling.start_frames: list does not say which frame"):
+        StartOversampled([1, 2, 3], start_frames=2, start_weight=2, field="stage2.sampling")
+
+
+def test_a_config_saved_before_sampling_existed_resumes_as_uniform_sampling():
+    from wamcore.train.loop import config_changes
+
+    now = {"train": {"steps": 4, "sampling": SamplingSpec().model_dump(mode="json")}}
+    before = {"train": {"steps": 4}}
+    assert config_changes(before, now) == {}
+    weighted = {"train": {"steps": 4, "sampling": {"start_frames": 8, "start_weight": 3}}}
+    assert config_changes(before, weighted) == {"train.sampling.start_frames": [0, 8],
+                                                "train.sampling.start_weight": [1, 3]}
