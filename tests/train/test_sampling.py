@@ -30,6 +30,26 @@ def test_each_start_sample_is_listed_start_weight_times(synthetic_dataset, kind)
     assert a["instruction"] == b["instruction"] and a["state"].equal(b["state"])
 
 
+@pytest.mark.parametrize("kind", ["windows", "pairs"])
+def test_at_gripper_changes_counts_from_the_last_change_of_the_gripper_command(synthetic_dataset, kind):
+    ds = LeRobotDataset(synthetic_dataset)
+    base = (ChunkWindowDataset(ds, horizon=4, delta=3) if kind == "windows" else FramePairDataset(ds, delta=3))
+    gripper = ds.column("action")[:, -1]
+    since = base.frames_since_phase_start()
+    changes = 0
+    for i, (ep, t) in enumerate(zip(base._ep, base._t)):
+        lo, _ = ds.episode_range(int(ep))
+        k = int(t)  # walk back to the episode's start or the frame whose sign differs from the one before
+        while k > 0 and np.sign(gripper[lo + k]) == np.sign(gripper[lo + k - 1]):
+            k -= 1
+        changes += k > 0
+        assert since[i] == t - k, (ep, t)
+    assert changes > 0  # the recording's gripper does change, so the rule is exercised
+    wrapped = StartOversampled(base, start_frames=3, start_weight=2, at_gripper_changes=True)
+    assert len(wrapped) == len(base) + int((since < 3).sum())
+    assert (since < 3).sum() > (base.frame_indices() < 3).sum()
+
+
 def test_an_epoch_of_batches_draws_the_start_frames_that_much_more_often(synthetic_dataset):
     base = ChunkWindowDataset(LeRobotDataset(synthetic_dataset), horizon=4, delta=3)
     wrapped = StartOversampled(base, start_frames=4, start_weight=5)
@@ -56,7 +76,7 @@ def test_sampling_changes_training_only_when_configured(synthetic_dataset, run_f
     assert same["loss"] == plain["loss"]
     assert weighted["loss"] != plain["loss"]
     saved = json.loads((tmp_path / "c" / "stage2" / "run_config.json").read_text())
-    assert saved["stage2"]["sampling"] == {"start_frames": 6, "start_weight": 4}
+    assert saved["stage2"]["sampling"] == {"start_frames": 6, "start_weight": 4, "at_gripper_changes": False}
 
 
 def test_a_setting_that_cannot_apply_is_an_error_naming_the_field(synthetic_dataset):
@@ -64,8 +84,10 @@ def test_a_setting_that_cannot_apply_is_an_error_naming_the_field(synthetic_data
         SamplingSpec(start_frames=4, start_weight=0)
     with pytest.raises(pydantic.ValidationError, match="start_frames"):
         SamplingSpec(start_frames=-1)
-    with pytest.raises(WindowConfigError, match=r"stage2.sampling.start_frames: list does not say which frame"):
+    with pytest.raises(WindowConfigError, match=r"stage2.sampling.start_frames: list does not say where each sample"):
         StartOversampled([1, 2, 3], start_frames=2, start_weight=2, field="stage2.sampling")
+    with pytest.raises(WindowConfigError, match=r"stage2.sampling.at_gripper_changes: .*frames_since_phase_start"):
+        StartOversampled([1, 2, 3], start_frames=2, start_weight=2, at_gripper_changes=True, field="stage2.sampling")
 
 
 def test_a_config_saved_before_sampling_existed_resumes_as_uniform_sampling():
@@ -77,3 +99,5 @@ def test_a_config_saved_before_sampling_existed_resumes_as_uniform_sampling():
     weighted = {"train": {"steps": 4, "sampling": {"start_frames": 8, "start_weight": 3}}}
     assert config_changes(before, weighted) == {"train.sampling.start_frames": [0, 8],
                                                 "train.sampling.start_weight": [1, 3]}
+    assert config_changes(before, {"train": {"steps": 4, "sampling": {"at_gripper_changes": True}}}) == {
+        "train.sampling.at_gripper_changes": [False, True]}

@@ -151,6 +151,23 @@ class DecodedFrames:
         return np.asarray(self._arrays[key][lo + idx])
 
 
+def _since_phase_start(ds: LeRobotDataset, action_key: str, eps: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """Per sample (episode, frame): frames since the episode's start or the last change of sign
+    of the gripper command (the action's last dimension), whichever is later."""
+    gripper = np.sign(ds.column(action_key)[:, -1])
+    out = np.empty(len(ts), dtype=np.int64)
+    for e in np.unique(eps):
+        lo, hi = ds.episode_range(int(e))
+        g = gripper[lo:hi]
+        starts = np.zeros(hi - lo, dtype=np.int64)
+        change = np.nonzero(g[1:] != g[:-1])[0] + 1
+        starts[change] = change
+        starts = np.maximum.accumulate(starts)
+        sel = eps == e
+        out[sel] = ts[sel] - starts[ts[sel]]
+    return out
+
+
 class ChunkWindowDataset(torch.utils.data.Dataset):
     """Stage-2 samples; see the module docstring for the item layout."""
 
@@ -184,6 +201,10 @@ class ChunkWindowDataset(torch.utils.data.Dataset):
     def frame_indices(self) -> np.ndarray:
         """The frame t of every sample, in sample order."""
         return self._t
+
+    def frames_since_phase_start(self) -> np.ndarray:
+        """Per sample: frames since its episode's start or the gripper command's last change of sign."""
+        return _since_phase_start(self.ds, self.config.action_key, self._ep, self._t)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         c, ds = self.config, self.ds
@@ -264,6 +285,10 @@ class FramePairDataset(torch.utils.data.Dataset):
         """The frame t of every pair, in sample order."""
         return self._t
 
+    def frames_since_phase_start(self) -> np.ndarray:
+        """Per pair: frames since its episode's start or the gripper command's last change of sign."""
+        return _since_phase_start(self.ds, self.action_key, self._ep, self._t)
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         ds = self.ds
         ep, t = int(self._ep[i]), int(self._t[i])
@@ -293,22 +318,24 @@ class FramePairDataset(torch.utils.data.Dataset):
 
 
 class StartOversampled(torch.utils.data.Dataset):
-    """``dataset`` with every sample at a frame t < ``start_frames`` listed ``start_weight`` times
-    (an epoch then draws each of them that many times as often as the others)."""
+    """``dataset`` with every sample less than ``start_frames`` frames after its episode's start
+    (or, with ``at_gripper_changes``, after the gripper command's last change of sign) listed
+    ``start_weight`` times: an epoch then draws each of them that many times as often."""
 
     def __init__(self, dataset: torch.utils.data.Dataset, start_frames: int, start_weight: int,
-                 field: str = "sampling"):
-        frame_indices = getattr(dataset, "frame_indices", None)
-        if frame_indices is None:
-            raise WindowConfigError(f"{field}.start_frames: {type(dataset).__name__} does not say which frame "
-                                    "each sample is at (no frame_indices())")
+                 at_gripper_changes: bool = False, field: str = "sampling"):
+        method = "frames_since_phase_start" if at_gripper_changes else "frame_indices"
+        since = getattr(dataset, method, None)
+        if since is None:
+            what = "at_gripper_changes" if at_gripper_changes else "start_frames"
+            raise WindowConfigError(f"{field}.{what}: {type(dataset).__name__} does not say where each sample is "
+                                    f"in its episode (no {method}())")
         if start_frames < 1 or start_weight < 1:
             raise WindowConfigError(f"{field}: start_frames={start_frames} and start_weight={start_weight} "
                                     "must both be positive")
-        t = np.asarray(frame_indices())
-        early = t < start_frames
+        early = np.asarray(since()) < start_frames
         self.dataset = dataset
-        self.index = np.repeat(np.arange(len(t), dtype=np.int64), np.where(early, start_weight, 1))
+        self.index = np.repeat(np.arange(len(early), dtype=np.int64), np.where(early, start_weight, 1))
 
     def __len__(self) -> int:
         return len(self.index)

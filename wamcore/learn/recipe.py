@@ -104,6 +104,8 @@ class RecipeSize(StrictModel):
     #: ``stage2_start_weight`` times as often as the rest (``stage2.sampling``; 0: uniform)
     stage2_start_frames: int = Field(default=0, ge=0)
     stage2_start_weight: PositiveInt = 1
+    #: ... counting from each change of the gripper command too (``stage2.sampling.at_gripper_changes``)
+    stage2_start_at_gripper_changes: bool = False
     #: stage 2's EMA of the weights (``stage2.ema.decay``; None: off), which evaluation then uses
     ema_decay: float | None = Field(default=None, gt=0.0, lt=1.0)
 
@@ -190,7 +192,8 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
                    "optim": {**optim, "schedule": size.stage2_schedule,
                              "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
                    "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}"),
-                   "sampling": {"start_frames": size.stage2_start_frames, "start_weight": size.stage2_start_weight},
+                   "sampling": {"start_frames": size.stage2_start_frames, "start_weight": size.stage2_start_weight,
+                                "at_gripper_changes": size.stage2_start_at_gripper_changes},
                    **({"ema": {"decay": size.ema_decay}} if size.ema_decay is not None else {})},
     }, overrides)
 

@@ -87,6 +87,9 @@ class SamplingSpec(StrictModel):
     start_frames: NonNegativeInt = 0
     #: how many times each such sample appears in an epoch (1: uniform sampling)
     start_weight: PositiveInt = 1
+    #: count the frames from the gripper command's last change of sign too (the action's last
+    #: dimension), not only from the episode's start: the carry after a grasp starts a phase
+    at_gripper_changes: bool = False
 
     @property
     def enabled(self) -> bool:

@@ -171,6 +171,7 @@ RENAMED_FIELDS = {f"policy.loss.{old}": f"policy.loss.{new}" for old, new in REN
 
 #: dotted field -> the value a checkpoint saved before the field existed was trained with
 ADDED_FIELDS = {"train.sampling.start_frames": 0, "train.sampling.start_weight": 1,
+                "train.sampling.at_gripper_changes": False,
                 "policy.expert.visual_standardize": False, "policy.expert.visual_std_floor": 0.1}
 
 
@@ -234,7 +235,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
     train_ds, _ = runner.datasets(run)
     if spec.sampling.enabled:
         train_ds = StartOversampled(train_ds, spec.sampling.start_frames, spec.sampling.start_weight,
-                                    field=f"{runner.kind}.sampling")
+                                    spec.sampling.at_gripper_changes, field=f"{runner.kind}.sampling")
     configs = _configs(run, runner, spec)
     groups = runner.optimizer_groups(model, spec)
     names = {id(p): n for n, p in model.named_parameters()}
