@@ -54,3 +54,13 @@ def test_statistics_are_those_of_the_training_tokens_and_travel_with_the_weights
         assert exported.classification.classes[key] == RETAINED
     again = load_policy(exported.path)
     torch.testing.assert_close(again.policy.expert.visual_mean, policy.expert.visual_mean)
+
+
+def test_a_policy_saved_before_the_field_existed_resumes_without_standardisation():
+    from wamcore.train.loop import config_changes
+
+    before = {"policy": {"expert": {"hidden": 64}}}
+    now = {"policy": {"expert": {"hidden": 64, "visual_standardize": False, "visual_std_floor": 0.1}}}
+    assert config_changes(before, now) == {}
+    on = {"policy": {"expert": {"hidden": 64, "visual_standardize": True, "visual_std_floor": 0.1}}}
+    assert config_changes(before, on) == {"policy.expert.visual_standardize": [False, True]}
