@@ -38,3 +38,21 @@ def test_planning_waits_until_objects_come_to_rest():
     assert ep.skills is None
     ep.plan(place_scene(bowl_vel=(0.0, 0.0, 0.2)), step=SETTLE_WAIT_STEPS)
     assert ep.skills is not None
+
+
+def test_executing_part_of_a_chunk_equals_planning_that_many_actions():
+    """Recording with ``actions_per_chunk`` 1 runs one action of each 8-action chunk. A phase
+    restart late in the look-ahead (the approach's 60-step timeout) clears the skill's memory;
+    the next plan must start from the memory the executed action left, as a 1-action plan does."""
+    scene = place_scene()  # the arm never moves in this snapshot: the approach times out and restarts
+    long, short = Episode(horizon=8), Episode(horizon=1)
+    restarts, prev_count = 0, 0
+    for step in range(8, 8 + 400):
+        a = long.plan(scene, step)[0]
+        b = short.plan(scene, step)[0]
+        np.testing.assert_array_equal(a, b, err_msg=f"step {step}")
+        first, one = long.planned[0], short.planned[0]  # the track after the executed action
+        assert (first.phase, first.count) == (one.phase, one.count)
+        restarts += step > 9 and first.count < prev_count
+        prev_count = first.count
+    assert restarts >= 2  # the scene did exercise the restart inside a look-ahead

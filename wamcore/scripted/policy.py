@@ -21,6 +21,7 @@ machine and the policy.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -124,6 +125,11 @@ class Episode:
         self.reason = ""
         self.track = _Track()
         self.planned: list[_Track] = []  # track after each planned action
+        # the skills' memory after each planned action, and the track and memory the chunk was
+        # planned from: a phase restart inside the look-ahead clears the memory, and when fewer
+        # actions than planned ran, the adopted track must get the memory it had then
+        self.planned_mem: list[list[dict[str, Any]]] = []
+        self.before: tuple[_Track, list[dict[str, Any]]] | None = None
         self.last_step: int | None = None
         self.retries = 0
         self.skill_log: list[str] = []
@@ -136,6 +142,10 @@ class Episode:
             k = int(np.clip(step - self.last_step, 0, len(self.planned)))
             if k > 0:
                 self.track = self.planned[k - 1].copy()
+                self.mem = copy.deepcopy(self.planned_mem[k - 1])
+            elif self.before is not None:
+                self.track = self.before[0].copy()
+                self.mem = copy.deepcopy(self.before[1])
         self.track.pos = np.asarray(priv["eef_pos"], dtype=np.float64).copy()
         self.track.mat = np.asarray(priv["eef_mat"], dtype=np.float64).copy()
         self.track.vel = np.asarray(priv.get("eef_vel", np.zeros(3)), dtype=np.float64).copy()
@@ -190,10 +200,12 @@ class Episode:
                     return out
                 t.phase, t.count, t.entered, t.integ = 0, 0, False, np.zeros(3)
                 restart_mem(self.mem[t.skill])
-        self.planned = []
+        self.before = (t.copy(), copy.deepcopy(self.mem))
+        self.planned, self.planned_mem = [], []
         for h in range(self.horizon):
             out[h] = self._act(t, priv)
             self.planned.append(t.copy())
+            self.planned_mem.append(copy.deepcopy(self.mem))
         if self._phase(t) is None and self.status == RUNNING:
             self.status = DONE
         return out
