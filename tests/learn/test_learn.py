@@ -183,7 +183,7 @@ def test_robot_joint_noise_is_bounded_and_reaches_the_record_spec():
         with pytest.raises(ValueError, match="robot_joint_noise"):
             RecipeSize(robot_joint_noise=bad)
     assert record_spec(RecipeSize(robot_joint_noise=0.02)).placements.robot_joint_noise == 0.02
-    assert record_spec(SIZES["cpu"]).placements.robot_joint_noise == 0.0  # the measured default keeps state 0's arm
+    assert record_spec(SIZES["cpu_official_style"]).placements.robot_joint_noise == 0.0  # state 0's arm
 
 
 def test_a_recipe_with_a_bad_placement_field_fails_before_any_work(tmp_path):
@@ -693,18 +693,27 @@ def test_own_spec_is_the_recording_over_its_training_placements():
         RecipeSize(yaw_range=4.0)
 
 
-def test_the_default_recipe_size_is_the_measured_one():
-    # the cpu size gives exactly the run config the committed result was trained with (its size
+@pytest.mark.parametrize("name, folder", [("cpu", "swap_layouts/record_noise"),
+                                          ("cpu_official_style", "final_official_style/constant_lr")])
+def test_the_named_recipe_sizes_are_the_measured_ones(name, folder):
+    # each named size gives exactly the run config its committed result was trained with (its size
     # file plus its --set items, recipe.json), and the result's size file reads back to it
     from pathlib import Path
 
-    from wamcore.learn.recipe import SIZES, RecipeSize, run_config
+    from wamcore.learn.recipe import SIZES, RecipeSize, record_spec, run_config
 
-    measured = Path(__file__).resolve().parents[2] / "results" / "learn" / "final_official_style" / "constant_lr"
+    measured = Path(__file__).resolve().parents[2] / "results" / "learn" / folder
     recipe = json.loads((measured / "recipe.json").read_text())
     saved = json.loads((measured / "train" / "stage2" / "run_config.json").read_text())
     out = Path(saved["data"]["dataset"]).parent  # the run's --out, as the saved paths name it
-    mine = run_config(out, SIZES["cpu"]).model_dump(mode="json")
+    mine = run_config(out, SIZES[name]).model_dump(mode="json")
+    # what is recorded too (placements, noise injection), not only what is trained; the
+    # evaluation-only fields may differ (the recipe lets them change between calls)
+    loose = {"eval_checkpoints", "curve_trials", "video_fps", "sim_workers", "num_workers"}
+    size_file = RecipeSize.model_validate(json.loads((measured / "size.json").read_text()))
+    assert record_spec(SIZES[name]) == record_spec(size_file)
+    if name == "cpu":
+        assert SIZES[name].model_dump(exclude=loose) == size_file.model_dump(exclude=loose)
     as_run = run_config(out, RecipeSize.model_validate(json.loads((measured / "size.json").read_text())),
                         overrides=recipe["overrides"]).model_dump(mode="json")
     from wamcore.train.loop import config_changes

@@ -12,7 +12,8 @@ def register(sub) -> None:
     r = own.add_parser("run", help="run recipe steps (default: all but own, in order)")
     r.add_argument("--out", required=True, help="recipe folder (dataset, frame cache, checkpoints, eval results)")
     r.add_argument("--size", default="cpu",
-                   help="cpu (the recipe), ci (every step, tiny) or a JSON/YAML file of RecipeSize fields")
+                   help="cpu (the recipe), cpu_official_style (the target at its official slot), ci (every step, "
+                        "tiny) or a JSON/YAML file of RecipeSize fields")
     r.add_argument("--steps", nargs="+", help="some of: record check stage1 stage2 eval own baseline plot (default: all but own)")
     r.add_argument("--backbone", default="qwen3vl", help="adapter of the cpu preset (default qwen3vl)")
     r.add_argument("--ablate-subgoal", action="store_true",

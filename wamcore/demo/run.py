@@ -83,7 +83,8 @@ def _eval_spec(size: DemoSize):
 
 
 #: the README section the report points to (tests/demo checks that it exists)
-LEARN_SECTION = "Train a policy on a CPU: 45/50 where blind replay of one demonstration gets 37/50"
+LEARN_SECTION = ("Train a policy on a CPU: 47/50 on libero_object and 49/50 on swap, where blind replay gets "
+                 "37/50 and 0/50")
 
 
 def expectations(size: DemoSize, stage2_final: dict, pooled: dict, health1: dict | None = None,

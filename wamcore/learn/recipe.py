@@ -41,7 +41,7 @@ DEFAULT_STEPS = tuple(s for s in STEPS if s != "own")
 
 class RecipeSize(StrictModel):
     """What the recipe records, trains and evaluates. ``SIZES["cpu"]``, the default, is the CPU
-    recipe as it was run and measured (``results/learn/final_official_style/constant_lr``); the field
+    recipe as it was run and measured (``results/learn/swap_layouts/record_noise``); the field
     defaults are the earlier wide-placement size (``results/learn/a40i``)."""
 
     tasks: tuple[int, ...] = (0,)
@@ -116,12 +116,24 @@ OFFICIAL_STYLE = ("alphabet_soup_1", "basket_1", "butter_1", "cream_cheese_1", "
                   "tomato_sauce_1")
 
 
+_CPU_POLICY = {"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
+               "expert": {"sample_temperature": 0.0, "chunk_ensemble": 0.5}}
+
 SIZES = {
-    # results/learn/final_official_style/constant_lr: 49 minutes on 2 cores, all steps together
-    "cpu": RecipeSize(anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03, checkpoint_every=500,
-                      stage2_schedule="constant", eval_checkpoints=(1500,), ema_decay=0.999,
-                      policy={"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
-                              "expert": {"sample_temperature": 0.0, "chunk_ensemble": 0.5}}),
+    # results/learn/swap_layouts/record_noise: 80 official-style demonstrations, the soup and the
+    # butter trading slots in half of them, recorded with noise injection (clean labels); the
+    # first frames drawn 4x as often in stage 2. 68 minutes on 2 cores (without the baselines)
+    "cpu": RecipeSize(demos_per_task=80, anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03,
+                      shuffle=("alphabet_soup_1", "butter_1"), shuffle_fraction=0.5, shuffle_derange=True,
+                      robot_joint_noise=0.02, record_noise=(0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.0),
+                      record_actions_per_chunk=1, stage2_steps=4000, checkpoint_every=500,
+                      stage2_schedule="constant", eval_checkpoints=(2000,), ema_decay=0.999,
+                      stage2_start_frames=24, stage2_start_weight=4, policy=_CPU_POLICY),
+    # results/learn/final_official_style/constant_lr: the target anchored at its official slot,
+    # 40 clean demonstrations; 49 minutes on 2 cores, all steps together
+    "cpu_official_style": RecipeSize(anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03, checkpoint_every=500,
+                                     stage2_schedule="constant", eval_checkpoints=(1500,), ema_decay=0.999,
+                                     policy=_CPU_POLICY),
     # every step at the smallest size (tests, a smoke run)
     "ci": RecipeSize(demos_per_task=2, stage1_steps=4, stage1_batch=4, stage2_steps=4, stage2_batch=2,
                      val_episodes=0, checkpoint_every=2, warmup_steps=0, num_workers=0),
