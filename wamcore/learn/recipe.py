@@ -122,7 +122,7 @@ _CPU_POLICY = {"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
 SIZES = {
     # results/learn/swap_layouts/record_noise: 80 official-style demonstrations, the soup and the
     # butter trading slots in half of them, recorded with noise injection (clean labels); the
-    # first frames drawn 4x as often in stage 2. 68 minutes on 2 cores (without the baselines)
+    # first frames drawn 4x as often in stage 2. 76 minutes on 2 cores, all steps together
     "cpu": RecipeSize(demos_per_task=80, anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03,
                       shuffle=("alphabet_soup_1", "butter_1"), shuffle_fraction=0.5, shuffle_derange=True,
                       robot_joint_noise=0.02, record_noise=(0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.0),
