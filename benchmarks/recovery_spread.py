@@ -17,23 +17,20 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 
 def episodes(root: Path) -> dict[str, dict]:
     """placement -> {"eef": (T, 3), "grip": (T,), "key": str} from a recorded dataset."""
-    progress = root / "meta" / "wamcore_progress.jsonl"
-    if not progress.is_file():
-        raise SystemExit(f"{progress}: not found (expected a dataset written by wamcore record)")
+    from wamcore.data.lerobot import LeRobotDataset
+    from wamcore.eval.placements import recorded_placements
+
+    ds = LeRobotDataset(root, check_videos=False)
+    state, action = ds.column("observation.state"), ds.column("action")
     out = {}
-    for line in progress.read_text().splitlines():
-        ep = json.loads(line)
-        table = pq.read_table(root / ep["data_file"], columns=["observation.state", "action", "episode_index"])
-        index = np.asarray(table.column("episode_index").to_numpy())
-        rows = index == ep["episode_index"]
-        state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))[rows]
-        action = np.stack(table.column("action").to_numpy(zero_copy_only=False))[rows]
-        out[ep["extra"]["placement"]] = {"eef": state[:, :3], "grip": action[:, 6], "key": ep["key"]}
+    for ep, row in enumerate(recorded_placements(ds)):
+        a, b = ds.episode_range(ep)
+        out[json.dumps(row["placement"], sort_keys=True)] = {"eef": state[a:b, :3], "grip": action[a:b, 6],
+                                                              "key": row["key"]}
     return out
 
 
@@ -79,9 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         r = report[name]
         print(f"| {name.replace('_frames', '')} | {r['median_mm']} mm | {r['p90_mm']} mm | {r['p99_mm']} mm | {r['max_mm']} mm |")
     if args.out is not None:
-        tmp = args.out.with_name(args.out.name + ".tmp")
-        tmp.write_text(json.dumps(report, indent=1) + "\n")
-        tmp.replace(args.out)
+        from wamcore.io import atomic_write_json
+
+        atomic_write_json(args.out, report)
     return 0
 
 

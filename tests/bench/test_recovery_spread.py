@@ -8,9 +8,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
+
+from wamcore.data.lerobot import LeRobotWriter, libero_features
+from wamcore.data.synthetic import synthetic_episode
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -23,20 +24,16 @@ def _load():
 
 
 def _dataset(root: Path, episodes: list[tuple[str, np.ndarray, np.ndarray]]) -> Path:
-    """A dataset with the columns and per-episode metadata the recorder writes, one file per episode."""
-    (root / "meta").mkdir(parents=True)
-    lines = []
+    """A recording written as ``wamcore record`` writes one: end-effector path and gripper command
+    per episode, the placement in the episode metadata."""
+    w = LeRobotWriter(root, fps=20, features=libero_features(8), robot_type="panda", resume=False)
     for i, (placement, eef, grip) in enumerate(episodes):
-        state = np.concatenate([eef, np.zeros((len(eef), 5))], axis=1).astype(np.float32)
-        action = np.zeros((len(eef), 7), np.float32)
-        action[:, 6] = grip
-        rel = f"data/chunk-000/file-{i:03d}.parquet"
-        (root / rel).parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table({"observation.state": list(state), "action": list(action),
-                                 "episode_index": np.full(len(eef), i)}), root / rel)
-        lines.append(json.dumps({"episode_index": i, "key": f"libero_object/0/{i}", "data_file": rel,
-                                 "extra": {"placement": placement}}))
-    (root / "meta" / "wamcore_progress.jsonl").write_text("\n".join(lines) + "\n")
+        ep = synthetic_episode(len(eef), 8, seed=i)
+        ep["observation.state"][:, :3] = eef
+        ep["action"][:, 6] = grip
+        w.add_episode(ep, task="pick up the alphabet soup and place it in the basket", key=f"libero_object/0/{i}",
+                      extra={"success": True, "task_id": 0, "placement": json.dumps({"alphabet_soup_1": placement})})
+    w.finalize()
     return root
 
 
@@ -47,8 +44,9 @@ def test_spread_is_the_distance_to_the_nearest_clean_position(tmp_path):
     noisy = line.copy()
     noisy[3, 1] += 0.004  # 4 mm off the path before the grasp
     noisy[8, 2] += 0.025  # 25 mm off during the carry
-    _dataset(tmp_path / "clean", [("A", line, grip), ("B", line, grip)])
-    _dataset(tmp_path / "noisy", [("A", noisy, grip), ("C", line + 1.0, grip)])  # C: no clean twin
+    a, b, c = [0.1, 0.0, 0.0, 0.0], [0.2, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0]
+    _dataset(tmp_path / "clean", [(a, line, grip), (b, line, grip)])
+    _dataset(tmp_path / "noisy", [(a, noisy, grip), (c, line + 1.0, grip)])  # c: no clean twin
     out = tmp_path / "spread.json"
     assert mod.main([str(tmp_path / "noisy"), str(tmp_path / "clean"), "--out", str(out)]) == 0
     r = json.loads(out.read_text())
@@ -56,16 +54,15 @@ def test_spread_is_the_distance_to_the_nearest_clean_position(tmp_path):
     assert r["all_frames"]["max_mm"] == pytest.approx(25.0, abs=0.01)
     assert r["carry_frames"]["max_mm"] == pytest.approx(25.0, abs=0.01)
     assert r["per_episode"][0]["median_mm"] == 0.0
-    d = mod.spread(mod.episodes(tmp_path / "noisy")["A"], mod.episodes(tmp_path / "clean")["A"])
+    key = json.dumps({"alphabet_soup_1": a}, sort_keys=True)
+    d = mod.spread(mod.episodes(tmp_path / "noisy")[key], mod.episodes(tmp_path / "clean")[key])
     np.testing.assert_allclose(d[3], 0.004, atol=1e-6)  # nearest clean point, not the same frame index
 
 
 def test_datasets_without_a_shared_placement_are_refused(tmp_path):
     mod = _load()
     line = np.zeros((3, 3))
-    _dataset(tmp_path / "clean", [("A", line, -np.ones(3))])
-    _dataset(tmp_path / "noisy", [("B", line, -np.ones(3))])
+    _dataset(tmp_path / "clean", [([0.1, 0.0, 0.0, 0.0], line, -np.ones(3))])
+    _dataset(tmp_path / "noisy", [([0.2, 0.0, 0.0, 0.0], line, -np.ones(3))])
     with pytest.raises(SystemExit, match="no placement in common"):
         mod.main([str(tmp_path / "noisy"), str(tmp_path / "clean")])
-    with pytest.raises(SystemExit, match="wamcore_progress.jsonl"):
-        mod.main([str(tmp_path / "none"), str(tmp_path / "clean")])

@@ -707,8 +707,9 @@ def test_the_named_recipe_sizes_are_the_measured_ones(name, folder):
     saved = json.loads((measured / "train" / "stage2" / "run_config.json").read_text())
     out = Path(saved["data"]["dataset"]).parent  # the run's --out, as the saved paths name it
     mine = run_config(out, SIZES[name]).model_dump(mode="json")
-    # what is recorded too (placements, noise injection), not only what is trained; the
-    # evaluation-only fields may differ (the recipe lets them change between calls)
+    # what is recorded too, not only what is trained: the placements for both; for cpu the whole
+    # size file (noise injection included), where constant_lr was run with --set items on top of
+    # its file; the evaluation-only fields may differ (the recipe lets them change between calls)
     loose = {"eval_checkpoints", "curve_trials", "video_fps", "sim_workers", "num_workers"}
     size_file = RecipeSize.model_validate(json.loads((measured / "size.json").read_text()))
     assert record_spec(SIZES[name]) == record_spec(size_file)
