@@ -53,7 +53,10 @@ def test_codec_roundtrip_keeps_dtype_and_shape():
 def test_round_trip(served):
     policy, server, client = served
     assert server.host == "127.0.0.1" and server.url.startswith("ws://127.0.0.1:")
-    assert client.metadata() == {"action_dim": 7, "horizon": 4, "name": "echo"}
+    assert client.metadata() == {"action_dim": 7, "horizon": 4, "name": "echo",
+                                 "wamcore/server": {"protocol": "wamcore", "replan_steps": None,
+                                                    "image_resize": "resize_with_pad_bilinear",
+                                                    "reset_message": {"wamcore/reset": True}}}
     health = client.health()
     assert health["ok"] is True and "inference_time_s" in health
     client.reset(["libero_goal/0/0", "libero_goal/0/1"])

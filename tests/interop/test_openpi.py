@@ -83,13 +83,15 @@ def test_openpi_client_gets_the_in_process_actions(served, seed, step, episode):
     policy, server = served
     client = WebsocketClientPolicy(host=server.url)
     try:
-        assert client.get_server_metadata() == policy.metadata()
+        meta = client.get_server_metadata()
+        assert {k: v for k, v in meta.items() if k != "wamcore/server"} == policy.metadata()
+        assert meta["wamcore/server"]["replan_steps"] is None
         rng = np.random.default_rng(seed)
         plain = _obs(rng)
-        # without episode keys: episode "openpi", step = earlier calls on this connection
+        # without episode keys: the connection's episode "openpi/0", step = earlier calls on it
         for k in range(2):
             got = client.infer(plain)["actions"]
-            want = policy.predict(_batch(plain, "openpi", k))[0]
+            want = policy.predict(_batch(plain, "openpi/0", k))[0]
             assert got.shape == (policy.config.action.horizon, 7) and got.dtype == np.float32
             assert np.array_equal(got, want)
         tagged = {**_obs(rng), "wamcore/episode_id": episode, "wamcore/step": step}
@@ -116,7 +118,8 @@ def test_bad_observation_is_a_clear_error_and_serving_goes_on(served, bad, messa
         with pytest.raises(RuntimeError, match="Error in inference server") as err:
             client.infer({**good, **bad})
         assert message in str(err.value)
-        assert np.array_equal(client.infer(good)["actions"], policy.predict(_batch(good, "openpi", 1))[0])
+        # the failed request executed nothing: the good one is the connection's first step
+        assert np.array_equal(client.infer(good)["actions"], policy.predict(_batch(good, "openpi/0", 0))[0])
     finally:
         client._ws.close()
 

@@ -35,8 +35,11 @@ def register(sub) -> None:
     from wamcore.serve.openpi import add_layout_args
 
     add_set_arg(p)  # fields of the eval spec (trials_per_task=5, suites.0.tasks=[0,1])
-    p.add_argument("--api-key-file", metavar="FILE",
-                   help="--policy-url: send this API key, as openpi's client does (default: $WAMCORE_API_KEY if set)")
+    key = p.add_mutually_exclusive_group()
+    key.add_argument("--api-key-file", metavar="FILE",
+                     help="--policy-url: send the API key in FILE, as openpi's client does (no key is sent unless asked)")
+    key.add_argument("--api-key-from-env", action="store_true",
+                     help="--policy-url: send the API key in $WAMCORE_API_KEY")
 
     add_layout_args(p)  # how observations map onto an openpi server's keys (--policy-url)
     p.set_defaults(func=run)
@@ -72,13 +75,16 @@ def run(args) -> int:
             if args.weights != "auto" or args.sample_temperature is not None or args.chunk_ensemble is not None:
                 raise ValueError("--weights, --sample-temperature and --chunk-ensemble apply to a --policy folder; "
                                  "a --policy-url server samples as it was started")
-            from wamcore.serve.client import RemotePolicy
+            from wamcore.serve.client import RemotePolicy, client_api_key
             from wamcore.serve.openpi import layout_from_args
-            from wamcore.serve.server import read_api_key
 
             policy = RemotePolicy(args.policy_url, layout=layout_from_args(args),
-                                  api_key=read_api_key(args.api_key_file))
-            info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name")}
+                                  api_key=client_api_key(args.policy_url, args.api_key_file, args.api_key_from_env))
+            policy.check_replan(spec.actions_per_chunk)
+            # what answers (source, weights and their digest, inference settings): a resume against a
+            # server that now serves another policy is refused, whatever its URL
+            info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name"),
+                    "server": policy.reported()}
         else:
             inference = {k: v for k, v in (("sample_temperature", args.sample_temperature),
                                            ("chunk_ensemble", args.chunk_ensemble)) if v is not None}

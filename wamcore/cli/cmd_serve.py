@@ -5,7 +5,7 @@ from __future__ import annotations
 
 def register(sub) -> None:
     from wamcore.serve.openpi import add_layout_args
-    from wamcore.serve.server import API_KEY_ENV, DEFAULT_MAX_FRAME_BYTES, PROTOCOLS
+    from wamcore.serve.server import API_KEY_ENV, DEFAULT_MAX_FRAME_BYTES, IMAGE_RESIZE, IMAGE_RESIZES, PROTOCOLS
 
     p = sub.add_parser("serve", help="serve a policy over a websocket (openpi's protocol, msgpack)")
     p.add_argument("--policy", required=True,
@@ -24,6 +24,20 @@ def register(sub) -> None:
                    help=f"refuse connections without this key (openpi's api_key; default: ${API_KEY_ENV} if set)")
     p.add_argument("--insecure", action="store_true",
                    help="serve a non-loopback --host without an API key (anyone who reaches the port drives the policy)")
+    p.add_argument("--replan-steps", type=int, metavar="N",
+                   help="openpi clients that send no wamcore/step execute N actions of each chunk (openpi's "
+                        "LIBERO example: 5): the server counts their steps in N per call, so chunk ensembling "
+                        "blends the right actions; without it an ensembling policy needs the episode keys")
+    p.add_argument("--image-resize", choices=IMAGE_RESIZES, default=IMAGE_RESIZE,
+                   help="openpi requests' images of another size than the policy's: resized as the evaluation "
+                        "does (default %(default)s), or none (refused)")
+    learned = p.add_argument_group("a checkpoint or export --policy")
+    learned.add_argument("--weights", choices=["auto", "raw", "ema"], default="auto",
+                         help="a checkpoint's raw weights or their moving average (auto: the average where kept)")
+    learned.add_argument("--sample-temperature", type=float, metavar="T",
+                         help="scale of the flow expert's starting noise (0: deterministic chunks); default: saved")
+    learned.add_argument("--chunk-ensemble", type=float, metavar="W",
+                         help="blend each replan with the previous chunk's overlap, weight W in [0, 1); default: saved")
     add_layout_args(p)
     p.set_defaults(func=run)
 
@@ -43,14 +57,25 @@ def run(args) -> int:
     try:
         if not args.max_frame_mb > 0:
             raise ValueError(f"--max-frame-mb {args.max_frame_mb}: expected a positive size")
+        if args.replan_steps is not None and args.replan_steps < 1:
+            raise ValueError(f"--replan-steps {args.replan_steps}: expected a positive number of actions")
         layout = layout_from_args(args)
-        policy = resolve_policy(args.policy, horizon=args.horizon, revision=args.revision)
+        inference = {k: v for k, v in (("sample_temperature", args.sample_temperature),
+                                       ("chunk_ensemble", args.chunk_ensemble)) if v is not None}
+        policy = resolve_policy(args.policy, horizon=args.horizon, revision=args.revision, weights=args.weights,
+                                inference=inference)
+        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+        server = PolicyServer(policy, host=args.host, port=args.port, protocol=args.protocol, layout=layout,
+                              max_frame_bytes=max(1, int(args.max_frame_mb * 2**20)), api_key=api_key,
+                              insecure=args.insecure, replan_steps=args.replan_steps, image_resize=args.image_resize)
     except (ValueError, TypeError) as exc:  # a --policy that names nothing loadable, or a bad flag
         raise UsageError(str(exc)) from exc
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    server = PolicyServer(policy, host=args.host, port=args.port, protocol=args.protocol, layout=layout,
-                          max_frame_bytes=max(1, int(args.max_frame_mb * 2**20)), api_key=api_key,
-                          insecure=args.insecure)
+    if server.ensemble and args.protocol == "openpi":
+        how = (f"clients without wamcore/step are counted {args.replan_steps} steps per call"
+               if args.replan_steps else "clients must send wamcore/episode_id and wamcore/step, or the server "
+               "needs --replan-steps N")
+        print(f"chunk ensembling on (chunk_ensemble={server.ensemble}): {how}; a client running several episodes "
+              f"on one connection sends {{'wamcore/reset': True}} between them (or reconnects)", flush=True)
     server.start()  # a port in use fails here at once (ServeError: exit 2)
     print(f"serving {policy.metadata().get('name', args.policy)} on {server.url} ({args.protocol} protocol, "
           f"{'API key required' if api_key else 'no API key'})", flush=True)

@@ -7,8 +7,10 @@ per (episode, step) from a seed, so the same episode replays identically.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import logging
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -53,14 +55,24 @@ def observation_of(config: PolicyConfig, supported_views=None) -> ObservationSpe
 class LearnedPolicy:
     """Implements :class:`wamcore.protocol.ActionChunkPolicy` for a :class:`WorldActionPolicy`."""
 
+    #: episodes whose last chunk is kept for chunk_ensemble; the least recently used goes first, so a
+    #: long-lived server whose clients never reset holds at most this many (a running episode is
+    #: touched every replan, so it is never the one dropped while fewer than this many run at once)
+    MAX_EPISODES = 256
+
     def __init__(self, policy: WorldActionPolicy, normalizer: Normalizer, device: str | torch.device = "cpu",
-                 seed: int = 0, fast: bool = True, source: str = ""):
+                 seed: int = 0, fast: bool = True, source: str = "", weights: str = "",
+                 max_episodes: int = MAX_EPISODES):
+        if not isinstance(max_episodes, int) or max_episodes < 1:
+            raise ValueError(f"max_episodes: expected a positive integer, got {max_episodes!r}")
         self.policy = policy.to(device).eval()
         self.normalizer = normalizer
         self.device = torch.device(device)
-        self.seed, self.fast, self.source = seed, fast, source
+        self.seed, self.fast, self.source, self.weights = seed, fast, source, weights
+        self.max_episodes = max_episodes
         #: episode id -> (step its last chunk began at, that chunk as returned), for chunk_ensemble
-        self._last: dict[str, tuple[int, np.ndarray]] = {}
+        self._last: OrderedDict[str, tuple[int, np.ndarray]] = OrderedDict()
+        self._digest: str | None = None
         self.observation = observation_of(policy.config, policy.adapter.supported_views)
         obs = self.observation
         missing = [k for k in obs.normalization_keys if k not in normalizer.stats]
@@ -81,7 +93,26 @@ class LearnedPolicy:
                 "image_hw": {v: list(hw) for v, hw in self.observation.image_hw.items()},
                 "backbone": self.config.backbone.adapter, "normalization": self.normalizer.mode,
                 "inference": {f: getattr(self.config.expert, f) for f in INFERENCE_FIELDS},
-                "source": self.source}
+                "source": self.source, "weights": self.weights, "weights_digest": self.weights_digest()}
+
+    def weights_digest(self) -> str:
+        """sha256 over every tensor's name, dtype, shape and bytes (computed once): which weights
+        answer, so a results folder can refuse to mix two policies behind one server URL."""
+        if self._digest is None:
+            h = hashlib.sha256()
+            for name, t in sorted(self.policy.state_dict().items()):
+                t = t.detach().cpu().contiguous()
+                h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+                h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+            self._digest = "sha256:" + h.hexdigest()
+        return self._digest
+
+    def session(self) -> "LearnedPolicy":
+        """The same weights with their own episode memory: a server gives each connection one, so
+        two clients (or two harnesses reusing episode ids) never blend into each other's chunks."""
+        other = copy.copy(self)
+        other._last = OrderedDict()
+        return other
 
     def reset(self, episode_ids: list[str]) -> None:
         """Forget these episodes' last chunks (kept only when expert.chunk_ensemble > 0; without
@@ -104,6 +135,9 @@ class LearnedPolicy:
                 n = min(len(old), len(out[i]))
                 out[i, :n] = (1.0 - w) * out[i, :n] + w * old[:n]
             self._last[e] = (s, out[i].copy())
+            self._last.move_to_end(e)
+            while len(self._last) > self.max_episodes:
+                self._last.popitem(last=False)
         return out
 
     def canonical(self, obs: ObservationBatch) -> CanonicalBatch:
@@ -193,13 +227,15 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int 
         from wamcore.export.loader import load_export
 
         policy, normalizer = load_export(path, device=device, prepare=prepare)
-        kind = "deploy export"
+        kind, used = "deploy export", "export"
     else:
         policy, normalizer = load_training_policy(path, device=device, prepare=prepare, weights=weights)
-        kind = "stage-2 checkpoint (" + open_checkpoint(path).resolve_weights(weights) + " weights)"
+        used = open_checkpoint(path).resolve_weights(weights)
+        kind = f"stage-2 checkpoint ({used} weights)"
     if inference:
         # the config (chunk_ensemble, read here) and the expert's own spec (its sampler reads it)
         policy.config = with_inference(policy.config, inference)
         policy.expert.spec = policy.config.expert
     logger.info("loaded the %s %s (backbone %s) on %s", kind, path, policy.config.backbone.adapter, device)
-    return LearnedPolicy(policy, normalizer, device=device, seed=seed, fast=fast, source=str(path))
+    return LearnedPolicy(policy, normalizer, device=device, seed=seed, fast=fast, source=str(path),
+                         weights=used)

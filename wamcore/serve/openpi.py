@@ -10,9 +10,20 @@ channel-first (3, H, W) becomes channel-last.
 the receiver's state (the server applies it to the state it receives, the client to the
 state it sends); ``None`` passes the vector through.
 
-Noise: wamcore policies draw the flow noise per (episode, step). openpi observations carry
-neither, so an observation may add ``wamcore/episode_id`` and ``wamcore/step``; without
-them the server uses episode ``"openpi"`` and the number of earlier calls on the connection.
+Episodes and steps: wamcore policies draw the flow noise per (episode, step), and chunk
+ensembling blends a chunk with the previous chunk of the same episode, shifted by the steps
+between them. openpi observations carry neither and openpi has no reset, so the server keeps
+them per connection (:class:`OpenpiSession`): an observation may add ``wamcore/episode_id`` and
+``wamcore/step``; without them the episode is the connection's ``openpi/K`` (K counts the
+resets, ``{"wamcore/reset": true}``, a message of its own; a new connection starts at 0) and
+the step is the number of earlier calls in that episode times ``replan_steps``, the actions the
+client executes per chunk (``wamcore serve --replan-steps N``; openpi's LIBERO example
+executes 5). A policy that ensembles and a request whose step the server cannot know is an
+error naming the fields, never a blend of the wrong actions.
+
+Images of another size than the policy was trained on are resized as the evaluation does
+(``resize_with_pad_bilinear``, the eval spec's ``image_resize``): openpi's LIBERO client sends
+224 px frames to a policy that may read 64 px ones.
 """
 
 from __future__ import annotations
@@ -25,7 +36,7 @@ import numpy as np
 
 from wamcore.protocol import ObservationBatch
 
-EPISODE_KEY, STEP_KEY = "wamcore/episode_id", "wamcore/step"
+EPISODE_KEY, STEP_KEY, RESET_KEY = "wamcore/episode_id", "wamcore/step", "wamcore/reset"
 
 
 def _libero_images() -> dict[str, str]:
@@ -75,8 +86,25 @@ def parse_image(value: Any, key: str) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def to_batch(obs: Any, layout: OpenpiLayout, default_step: int) -> ObservationBatch:
-    """One openpi observation -> an ObservationBatch of one."""
+def resize_to(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """``img`` at (height, width) as the evaluation brings renders to the policy size: aspect kept,
+    bilinear, padded with black (``resize_with_pad_bilinear``; the same function for a square)."""
+    from wamcore.eval.libero_env import resize_with_pad
+
+    h, w = int(hw[0]), int(hw[1])
+    if img.shape[:2] == (h, w):
+        return img
+    side = max(h, w)
+    square = resize_with_pad(img, side)
+    top, left = (side - h) // 2, (side - w) // 2
+    return np.ascontiguousarray(square[top:top + h, left:left + w])
+
+
+def to_batch(obs: Any, layout: OpenpiLayout, default_step: int | None,
+             default_episode: str = "openpi/0", image_hw: dict[str, tuple[int, int]] | None = None,
+             ) -> ObservationBatch:
+    """One openpi observation -> an ObservationBatch of one. ``default_step`` None: the request
+    must carry ``wamcore/step``. ``image_hw``: view -> (h, w) the images are resized to."""
     if not isinstance(obs, dict):
         raise ValueError(f"expected an observation dict, got {type(obs).__name__}")
     need = list(layout.image_keys.values()) + [layout.prompt_key] + ([layout.state_key] if layout.state_key else [])
@@ -90,7 +118,11 @@ def to_batch(obs: Any, layout: OpenpiLayout, default_step: int) -> ObservationBa
         raise ValueError(f"observation key {layout.prompt_key!r}: expected a string, got {type(prompt).__name__}")
     # np.stack, not img[None]: numpy gives a new length-1 axis stride 0, which takes the policy's
     # tensors down another kernel path and changes the rounding against an in-process batch of one
-    images = {view: np.stack([parse_image(obs[key], key)]) for view, key in layout.image_keys.items()}
+    hw = image_hw or {}
+    images = {}
+    for view, key in layout.image_keys.items():
+        img = parse_image(obs[key], key)
+        images[view] = np.stack([resize_to(img, hw[view]) if view in hw else img])
     if layout.state_key:
         raw = np.asarray(obs[layout.state_key])
         if raw.dtype.kind not in "fiu":
@@ -98,12 +130,67 @@ def to_batch(obs: Any, layout: OpenpiLayout, default_step: int) -> ObservationBa
         state = layout.pick_state(raw, f"observation key {layout.state_key!r}").astype(np.float32)[None]
     else:
         state = np.zeros((1, 0), np.float32)
-    episode = obs.get(EPISODE_KEY, "openpi")
+    episode = obs.get(EPISODE_KEY, default_episode)
     step = obs.get(STEP_KEY, default_step)
+    if step is None:
+        raise ValueError(f"the request has no {STEP_KEY!r} and the server does not know the control step")
     if not isinstance(episode, str) or isinstance(step, bool) or not isinstance(step, (int, np.integer)):
         raise ValueError(f"{EPISODE_KEY!r} must be a string and {STEP_KEY!r} an integer, got {episode!r}, {step!r}")
     return ObservationBatch(instructions=[prompt], images=images, state=state, episode_ids=[episode],
                             steps=np.array([int(step)]))
+
+
+class OpenpiSession:
+    """One connection's episodes and steps (see the module docstring).
+
+    ``ensemble``: the policy's ``chunk_ensemble`` weight (0: chunks do not depend on the previous
+    one, so an unknown step only picks the noise). ``replan_steps``: the actions the client
+    executes per chunk, or None when the server was not told.
+    """
+
+    def __init__(self, layout: OpenpiLayout, ensemble: float = 0.0, replan_steps: int | None = None,
+                 image_hw: dict[str, tuple[int, int]] | None = None):
+        if replan_steps is not None and (not isinstance(replan_steps, int) or replan_steps < 1):
+            raise ValueError(f"replan_steps: expected a positive integer, got {replan_steps!r}")
+        self.layout, self.ensemble, self.replan_steps, self.image_hw = layout, ensemble, replan_steps, image_hw
+        self.episode_index, self.calls = 0, 0
+        self._keyed_episode: str | None = None
+
+    @property
+    def episode(self) -> str:
+        return f"openpi/{self.episode_index}"
+
+    @staticmethod
+    def is_reset(obs: Any) -> bool:
+        return isinstance(obs, dict) and bool(obs.get(RESET_KEY, False))
+
+    def reset(self) -> list[str]:
+        """Start the connection's next episode; the ids whose memory the policy may drop."""
+        done = [self.episode] + ([self._keyed_episode] if self._keyed_episode else [])
+        self.episode_index, self.calls, self._keyed_episode = self.episode_index + 1, 0, None
+        return done
+
+    def batch(self, obs: Any) -> ObservationBatch:
+        keyed = isinstance(obs, dict) and STEP_KEY in obs
+        if self.replan_steps is not None:
+            step = self.calls * self.replan_steps
+        elif self.ensemble > 0 and not keyed:
+            raise ValueError(
+                f"the policy blends each chunk with the previous one (expert.chunk_ensemble={self.ensemble}), "
+                f"which needs the control step each chunk starts at: send {STEP_KEY!r} (and {EPISODE_KEY!r}) "
+                f"with every observation, or start the server with --replan-steps N (N: the actions the client "
+                f"executes per chunk), or serve with --chunk-ensemble 0")
+        else:
+            step = self.calls  # picks the noise only: no chunk depends on another
+        out = to_batch(obs, self.layout, default_step=step, default_episode=self.episode, image_hw=self.image_hw)
+        if isinstance(obs, dict) and EPISODE_KEY in obs:
+            self._keyed_episode = out.episode_ids[0]
+        return out
+
+    def answered(self) -> None:
+        """A chunk went back: the client executes it, so the episode's next call is a replan later
+        (a failed request executes nothing and counts no step)."""
+        self.calls += 1
 
 
 def from_batch(obs: ObservationBatch, i: int, layout: OpenpiLayout) -> dict[str, Any]:

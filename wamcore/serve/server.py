@@ -40,14 +40,18 @@ import numpy as np
 from wamcore.errors import WamcoreError
 from wamcore.protocol import ActionChunkPolicy, ObservationBatch
 from wamcore.serve.codec import pack, unpack
-from wamcore.serve.openpi import OpenpiLayout, to_batch
+from wamcore.serve.openpi import RESET_KEY, OpenpiLayout, OpenpiSession
 
 log = logging.getLogger("wamcore.serve")
 
+#: the metadata key where a wamcore server says how it feeds the policy (openpi clients ignore it)
+SERVER_KEY = "wamcore/server"
 OBS_FIELDS = ("instructions", "images", "state", "episode_ids", "steps", "privileged", "extra")
 PROTOCOLS = ("openpi", "wamcore")
 #: a LIBERO request is ~0.3 MB (two 224 px views) and a batch of 64 episodes ~20 MB
 DEFAULT_MAX_FRAME_BYTES = 64 * 2**20
+#: how openpi requests' images reach the policy's trained size (the eval spec's image_resize)
+IMAGE_RESIZE, IMAGE_RESIZES = "resize_with_pad_bilinear", ("resize_with_pad_bilinear", "none")
 
 
 def obs_to_wire(obs: ObservationBatch) -> dict[str, Any]:
@@ -142,15 +146,25 @@ class PolicyServer:
     def __init__(self, policy: ActionChunkPolicy, host: str = "127.0.0.1", port: int = 8765,
                  protocol: str = "openpi", layout: OpenpiLayout | None = None,
                  max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, api_key: str | None = None,
-                 insecure: bool = False):
+                 insecure: bool = False, replan_steps: int | None = None, image_resize: str = IMAGE_RESIZE):
         check_bind(host, api_key, insecure)
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol {protocol!r}: expected one of {list(PROTOCOLS)}")
         if not isinstance(max_frame_bytes, int) or max_frame_bytes < 1:
             raise ValueError(f"max_frame_bytes must be a positive integer, got {max_frame_bytes!r}")
+        if replan_steps is not None and (isinstance(replan_steps, bool) or not isinstance(replan_steps, int)
+                                         or replan_steps < 1):
+            raise ValueError(f"replan_steps (--replan-steps): expected a positive integer, got {replan_steps!r}")
+        if image_resize not in IMAGE_RESIZES:
+            raise ValueError(f"image_resize (--image-resize) {image_resize!r}: expected one of {list(IMAGE_RESIZES)}")
         self.policy, self.host, self.port = policy, host, port
         self.protocol, self.layout, self.max_frame_bytes = protocol, layout or OpenpiLayout(), max_frame_bytes
-        self.api_key = api_key
+        self.api_key, self.replan_steps, self.image_resize = api_key, replan_steps, image_resize
+        meta = policy.metadata()
+        #: the policy's chunk_ensemble weight: chunks that depend on the previous one need its step
+        self.ensemble = float((meta.get("inference") or {}).get("chunk_ensemble", 0.0) or 0.0)
+        self.image_hw = ({v: tuple(hw) for v, hw in (meta.get("image_hw") or {}).items()}
+                         if image_resize != "none" else None)
         self._lock = threading.Lock()  # one policy call at a time, whatever the number of clients
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -183,28 +197,48 @@ class PolicyServer:
             else:
                 log.warning("client %s disconnected without a close handshake (code %s)", peer, rcvd or 1006)
 
+    def metadata(self) -> dict[str, Any]:
+        """The policy's metadata and how this server feeds it (``wamcore/server``)."""
+        return {**self.policy.metadata(), SERVER_KEY: {"protocol": self.protocol, "replan_steps": self.replan_steps,
+                                                       "image_resize": self.image_resize,
+                                                       "reset_message": {RESET_KEY: True}}}
+
+    def _session_policy(self):
+        """Each connection's own episode memory where the policy keeps one (``session()``)."""
+        make = getattr(self.policy, "session", None)
+        return make() if callable(make) else self.policy
+
     async def _serve_openpi(self, ws) -> None:
-        await ws.send(pack(self.policy.metadata()))
-        calls = 0
+        await ws.send(pack(self.metadata()))
+        policy = self._session_policy()
+        session = OpenpiSession(self.layout, ensemble=self.ensemble, replan_steps=self.replan_steps,
+                                image_hw=self.image_hw)
         while True:
             raw = await ws.recv()
             t0 = time.monotonic()
             try:
-                obs = to_batch(unpack(raw), self.layout, default_step=calls)
-                actions, dt = await asyncio.to_thread(self._call, self.policy.predict, obs)
+                msg = unpack(raw)
+                if session.is_reset(msg):
+                    _, dt = await asyncio.to_thread(self._call, policy.reset, session.reset())
+                    await ws.send(pack({"reset": True, "episode": session.episode,
+                                        "server_timing": {"infer_ms": dt * 1000.0}}))
+                    continue
+                obs = session.batch(msg)
+                actions, dt = await asyncio.to_thread(self._call, policy.predict, obs)
                 actions = np.asarray(actions)
                 if actions.ndim != 3 or actions.shape[0] != 1:
                     raise RuntimeError(f"policy returned actions of shape {actions.shape}, expected (1, H, A)")
                 reply = pack({"actions": actions[0], "server_timing": {"infer_ms": dt * 1000.0,
                                                                        "total_ms": (time.monotonic() - t0) * 1000.0}})
+                session.answered()
             except Exception as exc:  # the client gets the reason; the connection and server go on
                 log.info("request failed: %s: %s", type(exc).__name__, exc)
                 reply = f"wamcore serve: {type(exc).__name__}: {exc}"
-            calls += 1
             await ws.send(reply)
 
     async def _serve_wamcore(self, ws) -> None:
-        await ws.send(pack({"type": "metadata", "metadata": self.policy.metadata(), "inference_time_s": 0.0}))
+        await ws.send(pack({"type": "metadata", "metadata": self.metadata(), "inference_time_s": 0.0}))
+        policy = self._session_policy()
         while True:
             raw = await ws.recv()
             try:
@@ -213,11 +247,11 @@ class PolicyServer:
                 if kind == "health":
                     reply = {"type": "health", "ok": True, "inference_time_s": 0.0}
                 elif kind == "reset":
-                    _, dt = await asyncio.to_thread(self._call, self.policy.reset, list(req["episode_ids"]))
+                    _, dt = await asyncio.to_thread(self._call, policy.reset, list(req["episode_ids"]))
                     reply = {"type": "reset", "ok": True, "inference_time_s": dt}
                 elif kind == "predict":
                     obs = obs_from_wire(req.get("obs"))
-                    actions, dt = await asyncio.to_thread(self._call, self.policy.predict, obs)
+                    actions, dt = await asyncio.to_thread(self._call, policy.predict, obs)
                     reply = {"type": "actions", "actions": np.asarray(actions), "inference_time_s": dt}
                 else:
                     reply = {"type": "error", "error": f"unknown request type {kind!r}; expected health, reset or predict",
