@@ -24,6 +24,10 @@ logger = logging.getLogger(__name__)
 MAIN_VIEW = "main"
 WRIST_VIEW = "wrist"
 
+#: offset of the alignment projection's seed from ``spec.seed`` (the queries take +1, grown
+#: embedding rows +2)
+ALIGN_SEED_OFFSET = 4
+
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
@@ -167,16 +171,18 @@ class BackboneAdapter(nn.Module):
             raise SpecError(f"backbone.adapter is {spec.adapter!r} but this is the {self.name!r} adapter")
         self.spec = spec
         self.layout = layout or QueryLayout()
-        self.backbone = self.build_backbone(spec)
+        # every build path (tiny preset, folder, hub, weights random or supplied) draws from
+        # spec.seed and leaves the caller's generator as it was: from_pretrained and
+        # _from_config initialise weights from the global generator before loading
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(spec.seed)
+            self.backbone = self.build_backbone(spec)
         if spec.num_language_layers is not None:
             self._truncate(spec.num_language_layers)
         hidden = self.backbone_hidden_size()
         self.alignment = HiddenAlignment.resolve(hidden, core_width or hidden, spec.alignment)
-        self.align = (
-            nn.Identity()
-            if self.alignment.projection == "identity"
-            else nn.Linear(hidden, self.alignment.core_width)
-        )
+        self.align = nn.Identity() if self.alignment.projection == "identity" else self._seeded_linear(
+            hidden, self.alignment.core_width, spec.seed + ALIGN_SEED_OFFSET)
         dtype = torch_dtype(spec.dtype)
         gen = torch.Generator().manual_seed(spec.seed + 1)
         std = 0.02
@@ -187,6 +193,14 @@ class BackboneAdapter(nn.Module):
         if isinstance(self.align, nn.Linear):
             self.align.to(dtype)
         self.latent_action_token_id, self.flow_token_id = self.register_placeholders()
+
+    @staticmethod
+    def _seeded_linear(width_in: int, width_out: int, seed: int) -> nn.Linear:
+        """``nn.Linear`` drawn from ``seed`` alone: two builds with one seed agree, and the
+        caller's global generator is neither read nor advanced (fork_rng restores it)."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return nn.Linear(width_in, width_out)
 
     # ------------------------------------------------------------------ instructions
 

@@ -371,13 +371,13 @@ class NoisyInEval(Qwen3VLAdapter):
 
 
 class UnseededExtraInit(Qwen3VLAdapter):
-    """Re-draws the final norm after building, from the unseeded global generator."""
+    """Re-draws the final norm after construction, from the unseeded global generator (inside
+    build_backbone the base class seeds it from spec.seed since issue 43)."""
 
-    def build_backbone(self, spec):
-        model = super().build_backbone(spec)
+    def __init__(self, spec, layout=None, core_width=None):
+        super().__init__(spec, layout, core_width)
         with torch.no_grad():
-            model.language_model.norm.weight.normal_(1.0, 0.1)
-        return model
+            self.backbone.language_model.norm.weight.normal_(1.0, 0.1)
 
 
 class ReseedsGlobalRNG(Qwen3VLAdapter):
@@ -744,7 +744,8 @@ CASES = [
     (BlankForMaskedWrist, "view_masks", 10, "must be left out of the prompt"),
     (StripsControlStrings, "instruction", 11, "dropped instead of kept as text"),
     (AlignmentNeverFrozen, "determinism_gradients", 4, "group 'alignment'"),
-    (UnseededExtraInit, "save_reload", 6, "two builds of the same spec (same seed) differ"),
+    # every build is checked for what it does to the caller's generator (issue 43), which is seen first
+    (UnseededExtraInit, "save_reload", 6, "building the adapter changed torch's global CPU generator"),
     (ReseedsGlobalRNG, "no_hidden_state", 19, "changed torch's global CPU generator"),
     # a clause that compares forwards reports nondeterminism and in-place changes as what they are
     (NoisyInEval, "save_reload", 6, "two forwards of the same batch in eval mode give different"),

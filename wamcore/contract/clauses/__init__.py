@@ -16,6 +16,7 @@ module                    clauses
 ``persistence``           6 save_reload, 16 pretrained
 ``reference``             17 reference_inputs, 20 model_inputs
 ``hidden_state``          19 no_hidden_state, 21 resources
+``concurrency``           25 concurrency
 ========================  ===========================================================
 """
 
@@ -32,7 +33,11 @@ from wamcore.contract.clauses._base import (
     _running,
     _violate,
     _wrap,
+    defaults_changed,
+    restore_defaults,
+    torch_defaults,
 )
+from wamcore.contract.clauses.concurrency import check_concurrency
 from wamcore.contract.clauses.batch import check_bad_input, check_batch_independence, check_caller_batch
 from wamcore.contract.clauses.dtype import check_dtype, check_truncation
 from wamcore.contract.clauses.gradients import check_determinism_and_gradients, check_freeze_groups, check_training_smoke
@@ -80,6 +85,8 @@ CLAUSES.update({
                check_tokenizer_unchanged),
         Clause(24, "attention_layout", "queries see every real token before them, nothing sees the queries",
                check_attention_layout),
+        Clause(25, "concurrency", "two forwards at once on one adapter each get their own result",
+               check_concurrency),
     ]
 })
 
@@ -89,7 +96,8 @@ DEFAULT_EXAMPLES = {"shapes": 8, "query_influence": 4, "batch_independence": 6, 
                     "view_masks": 4, "instruction": 3, "caller_batch": 4, "query_parameters": 3, "dtype": 2,
                     "truncation": 1, "pretrained": 1, "reference_inputs": 4, "freeze_groups": 1,
                     "no_hidden_state": 2, "model_inputs": 3,
-                    "resources": 3, "container_order": 3, "tokenizer_unchanged": 1, "attention_layout": 2}
+                    "resources": 3, "container_order": 3, "tokenizer_unchanged": 1, "attention_layout": 2,
+                    "concurrency": 2}
 
 
 def _find_violation(exc: BaseException, depth: int = 0) -> ContractViolation | None:
@@ -109,8 +117,16 @@ def run_clause(key: str, subject: ContractSubject, examples: int | None = None) 
     clause = CLAUSES[key]
     _running.append(key)
     _drawn[0] = 0
+    # torch's process-wide settings, around every clause: an adapter that changes one once
+    # (the thread count on its first no_grad forward) is seen in whichever clause runs first
+    defaults = torch_defaults()
     try:
         values = clause.check(subject, examples or DEFAULT_EXAMPLES[key])
+        moved = defaults_changed(defaults)
+        if moved:
+            raise _violate(key, f"torch's global settings changed while the clause ran the adapter ({moved}): set "
+                           "dtypes, threads and modes on the model or restore them (torch.no_grad() as a context, "
+                           "never torch.set_num_threads / set_grad_enabled / set_default_dtype process-wide)")
     except ContractViolation as exc:
         if exc.clause.key != key:  # raised by a helper clause run inside this one
             raise _violate(key, str(exc)) from exc
@@ -125,6 +141,7 @@ def run_clause(key: str, subject: ContractSubject, examples: int | None = None) 
         raise _wrap(exc, "the adapter") from exc
     finally:
         _running.pop()
+        restore_defaults(defaults)
     return {**(values or {}), "examples": max(_drawn[0], 1)}
 
 

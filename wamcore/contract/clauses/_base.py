@@ -4,10 +4,12 @@ wrappers that report an adapter's error under the running clause, and the compar
 from __future__ import annotations
 
 import os
+import random
 import tempfile
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
 import torch
 from hypothesis import HealthCheck, Phase, settings
 
@@ -50,12 +52,36 @@ class ContractSubject:
         key = (hidden_size, core_width, self.seed if seed is None else seed, layout, tuple(sorted(overrides.items())))
         if fresh or key not in self._cache:
             spec = self.adapter_cls.tiny_spec(hidden_size=hidden_size, seed=key[2], **overrides)
-            adapter = self.adapter_cls(spec, layout=layout, core_width=core_width)
+            adapter = self.construct(spec, layout=layout, core_width=core_width)
             adapter.eval()
             if fresh:
                 return adapter
             self._cache[key] = adapter
         return self._cache[key]
+
+    def construct(self, spec: Any, what: str = "building the adapter", **kwargs: Any) -> BackboneAdapter:
+        """``adapter_cls(spec, **kwargs)``, every build path (the tiny preset, a folder, the
+        hub, ``weights`` random or supplied) checked for what it does to the caller's process:
+        the global generators and torch's global settings are what they were before."""
+        source = getattr(spec, "model", None)
+        where = what if source is None or "backbone.model" in what else f"{what} from backbone.model={source!r}"
+        defaults = torch_defaults()
+        with DistinctiveRNG():
+            before = rng_state()
+            adapter = self.adapter_cls(spec, **kwargs)
+            changed = rng_changed(before)
+        if changed:
+            raise _violate(_running[-1] if _running else "no_hidden_state",
+                           f"{where} changed {changed}: a build must draw from a local generator or inside "
+                           "torch.random.fork_rng (seeding the global generator makes every later draw of the caller "
+                           "the same; consuming it shifts them)")
+        moved = defaults_changed(defaults)
+        if moved:
+            restore_defaults(defaults)
+            raise _violate(_running[-1] if _running else "no_hidden_state",
+                           f"{where} changed torch's global settings ({moved}): set dtypes, threads and modes on the "
+                           "model, never process-wide")
+        return adapter
 
     #: width and seed offset of the tiny checkpoint the reference clauses load
     CHECKPOINT_HIDDEN = 32
@@ -70,6 +96,67 @@ class ContractSubject:
                                                   seed=self.seed + self.CHECKPOINT_SEED_OFFSET)
             self._extra["checkpoint"] = (tmp, folder)
         return self._extra["checkpoint"][1]
+
+
+# --------------------------------------------------------------------------- the caller's process
+
+
+def rng_state() -> tuple:
+    return torch.get_rng_state(), random.getstate(), np.random.get_state()
+
+
+class DistinctiveRNG:
+    """Global generators in a state no plain ``manual_seed(k)`` recreates (so an adapter that
+    reseeds is seen), restored afterwards (the check leaves the caller's state alone)."""
+
+    def __enter__(self):
+        self.saved = rng_state()
+        torch.manual_seed(0x5EED)
+        torch.rand(7)
+        random.seed(0x5EED)
+        random.random()
+        np.random.seed(0x5EED)
+        np.random.random_sample(7)
+        return self
+
+    def __exit__(self, *exc):
+        torch.set_rng_state(self.saved[0])
+        random.setstate(self.saved[1])
+        np.random.set_state(self.saved[2])
+        return False
+
+
+def rng_changed(before: tuple) -> str | None:
+    now = rng_state()
+    if not torch.equal(before[0], now[0]):
+        return "torch's global CPU generator"
+    if before[1] != now[1]:
+        return "Python's random module"
+    if any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(before[2], now[2])):
+        return "numpy's global random state"
+    return None
+
+
+def torch_defaults() -> dict[str, Any]:
+    return {"default dtype": torch.get_default_dtype(), "grad mode": torch.is_grad_enabled(),
+            "threads": torch.get_num_threads(), "deterministic algorithms": torch.are_deterministic_algorithms_enabled(),
+            "float32 matmul precision": torch.get_float32_matmul_precision(),
+            "anomaly detection": torch.is_anomaly_enabled(), "inference mode": torch.is_inference_mode_enabled()}
+
+
+def restore_defaults(saved: dict[str, Any]) -> None:
+    torch.set_default_dtype(saved["default dtype"])
+    torch.set_grad_enabled(saved["grad mode"])
+    torch.set_num_threads(saved["threads"])
+    torch.use_deterministic_algorithms(saved["deterministic algorithms"])
+    torch.set_float32_matmul_precision(saved["float32 matmul precision"])
+    torch.set_anomaly_enabled(saved["anomaly detection"])
+
+
+def defaults_changed(before: dict[str, Any]) -> str | None:
+    now = torch_defaults()
+    diff = [f"{k} {before[k]} -> {now[k]}" for k in before if now[k] != before[k]]
+    return ", ".join(diff) or None
 
 
 def _settings(max_examples: int) -> settings:

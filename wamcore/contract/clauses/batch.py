@@ -52,7 +52,7 @@ def check_batch_independence(subject: ContractSubject, examples: int) -> dict[st
     worst = [0.0]
 
     @_settings(examples)
-    @given(recipe=batch_recipes(adapter.supported_views, min_batch=2, max_batch=3), data=st.data())
+    @given(recipe=batch_recipes(adapter.supported_views, min_batch=2, max_batch=6), data=st.data())
     def prop(recipe: BatchRecipe, data) -> None:
         _drawn_one()
         note(repr(recipe))
@@ -84,8 +84,41 @@ def check_batch_independence(subject: ContractSubject, examples: int) -> dict[st
             raise _violate("batch_independence", f"reordering the batch changes latent-action states by {diff:.3g}")
 
     prop()
+    worst[0] = max(worst[0], _every_row_of_a_large_batch(adapter))
     leak = _adversarial_padding(adapter)
     return {"batch_independence_max_abs_diff": worst[0], "pad_probe_max_abs_diff": leak}
+
+
+#: five instructions whose order by length is no involution (sorting by length and
+#: applying the sort again instead of its inverse puts other samples in most rows)
+_FIVE = ("put the mug in the basket and then close the top drawer", "open", "pick up the black bowl",
+         "turn on the stove", "place the bowl on the plate")
+
+
+def _every_row_of_a_large_batch(adapter) -> float:
+    """Every sample of a batch of five (lengths all different, the wrist camera missing in
+    some) against the same sample run alone: an adapter that reorders samples from some
+    batch size on (sorting by length for packing) must hand every row back to its sample."""
+    views = adapter.supported_views
+    present = (True, False, True, True, False) if "wrist" in views else None
+    sizes = ((40, 48),) + tuple((32, 56) for _ in views[1:])
+    batch = BatchRecipe(_FIVE, views, 40, 48, 31, present, sizes if len(views) > 1 else None, "scene").build()
+    full = _forward(adapter, batch)
+    worst = 0.0
+    for k in range(batch.batch_size):
+        alone = _forward(adapter, batch.select([k]))
+        _check_padded_row(full, alone, k, batch.batch_size)
+        for name in ("latent_action_states", "flow_states"):
+            a, b = getattr(full, name)[k].float(), getattr(alone, name)[0].float()
+            diff = float((a - b).abs().max())
+            worst = max(worst, diff)
+            tol = (1e-4 if getattr(full, name).dtype == torch.float32 else 5e-2) * (1.0 + float(b.abs().max()))
+            if diff > tol:
+                raise _violate("batch_independence", f"{name} of sample {k} in a batch of {batch.batch_size} differ "
+                               f"by {diff:.3g} from the sample run alone (tolerance {tol:.3g}): rows handed back to "
+                               "the wrong samples (a reordering for packing or sorting by length undone with the "
+                               "permutation instead of its inverse), or state shared between rows")
+    return worst
 
 
 #: a long instruction (past the token limit: it is truncated there) beside a one-word one

@@ -9,6 +9,7 @@ import torch
 from hypothesis import given, note
 from hypothesis import strategies as st
 
+from wamcore.adapter import CanonicalBatch
 from wamcore.contract.clauses._base import (
     ContractSubject,
     _call,
@@ -117,6 +118,8 @@ def _check_modes_and_groups(adapter, batch, groups: dict[str, list[str]]) -> Non
                            "set_grad_enabled(self.training) inside the adapter)")
         if not mode and grad:
             with_grad = out
+        if mode and not grad:
+            in_train = out
     adapter.eval()
     with torch.no_grad():
         no_grad = adapter(batch)
@@ -124,6 +127,17 @@ def _check_modes_and_groups(adapter, batch, groups: dict[str, list[str]]) -> Non
     if d > 1e-5 * (1.0 + float(no_grad.latent_action_states.float().abs().max())):
         raise _violate(key, f"eval-mode query states differ by {d:.3g} with gradients on and off: the forward "
                        "takes another path under no_grad")
+    dropout = _dropout(adapter)
+    if dropout is None:  # nothing random in train mode: train and eval must agree
+        for name in ("latent_action_states", "flow_states", "tokens"):
+            a, b = getattr(in_train, name), getattr(no_grad, name)
+            d = _max_diff(a, b)
+            if d > 1e-5 * (1.0 + float(b.float().abs().max())):
+                raise _violate(key, f"the backbone has no dropout, yet {name} differ by {d:.3g} between train and "
+                               f"eval mode on a padded batch of {batch.batch_size}: the forward takes another path "
+                               "in train mode (a padding mask, positions or an image argument left out when "
+                               "self.training, augmentation the caller did not ask for)")
+    _check_gradient_scale(adapter, batch)
     backbone_groups = [g for g in groups if g != "query_embeddings"]
     for out_name, own in (("latent_action_states", "latent_action_queries"), ("flow_states", "flow_queries")):
         adapter.zero_grad(set_to_none=True)
@@ -137,6 +151,111 @@ def _check_modes_and_groups(adapter, batch, groups: dict[str, list[str]]) -> Non
                                "output group is cut from the backbone (detached, computed from a copy, or read "
                                "before the layers run)")
     adapter.zero_grad(set_to_none=True)
+
+
+def _dropout(adapter) -> str | None:
+    """Where the adapter draws randomness in train mode (a dropout module or a config's
+    dropout rate above zero), or None."""
+    for name, m in adapter.named_modules():
+        if isinstance(m, torch.nn.modules.dropout._DropoutNd) and m.p > 0:
+            return name
+    configs = [getattr(adapter.backbone, "config", None)]
+    seen = set()
+    while configs:
+        c = configs.pop()
+        if c is None or id(c) in seen:
+            continue
+        seen.add(id(c))
+        for k, v in vars(c).items():
+            if "dropout" in k and isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0:
+                return f"config.{k}"
+            if hasattr(v, "to_dict") and hasattr(v, "model_type"):
+                configs.append(v)
+    return None
+
+
+def _vision_parameters(adapter) -> list[torch.Tensor]:
+    """Backbone parameters outside the language model and the token embedding: the vision
+    tower, the merger or connector."""
+    from wamcore.contract.clauses.reference import language_model
+
+    _, lm = language_model(adapter)
+    inside = {id(p) for p in lm.parameters()}
+    try:
+        inside.add(id(adapter.backbone.get_input_embeddings().weight))
+    except Exception:
+        pass
+    return [p for p in adapter.backbone.parameters() if id(p) not in inside and p.is_floating_point()]
+
+
+#: relative agreement of the autograd directional derivative with a central difference
+#: (float32 tiny presets agree to about 0.2 %)
+GRADIENT_SCALE_TOLERANCE = 0.05
+
+
+def _check_gradient_scale(adapter, batch) -> None:
+    """Gradients of the right size, not only present: the directional derivative autograd
+    gives along a random direction equals a central finite difference of the same loss, for
+    a loss on each query group alone along its own queries, and for a loss on both groups
+    along the vision parameters, with every view present and with the main view alone (so
+    the features of a view that are detached while another view's flow show)."""
+    key = "determinism_gradients"
+    if adapter.latent_action_queries.dtype != torch.float32:
+        return  # a central difference in half precision measures rounding
+    adapter.eval()
+    gen = torch.Generator().manual_seed(43)
+    with torch.no_grad():
+        ref = _call("the adapter's forward", adapter, batch)
+    weights = {n: torch.randn(getattr(ref, n).shape, generator=gen) for n in ("latent_action_states", "flow_states")}
+
+    def loss(out, names) -> torch.Tensor:
+        return sum((getattr(out, n).float() * weights[n]).sum() for n in names)
+
+    def compare(what: str, params: list[torch.Tensor], names: tuple[str, ...], b) -> None:
+        if not params:
+            return
+        dirs = [torch.randn(p.shape, generator=gen) * float(p.detach().abs().mean().clamp_min(1e-3)) for p in params]
+        flags = [p.requires_grad for p in params]
+        try:
+            for p in params:
+                p.requires_grad_(True)
+            with torch.enable_grad():
+                value = loss(_call("the adapter's forward with gradients on", adapter, b), names)
+                grads = torch.autograd.grad(value, params, allow_unused=True)
+            auto = sum(float((g * v).sum()) for g, v in zip(grads, dirs) if g is not None)
+            eps = 1e-2
+            with torch.no_grad():
+                for p, v in zip(params, dirs):
+                    p.add_(eps * v)
+                up = float(loss(_call("the adapter's forward", adapter, b), names))
+                for p, v in zip(params, dirs):
+                    p.sub_(2 * eps * v)
+                down = float(loss(_call("the adapter's forward", adapter, b), names))
+                for p, v in zip(params, dirs):
+                    p.add_(eps * v)
+        finally:
+            for p, f in zip(params, flags):
+                p.requires_grad_(f)
+        fd = (up - down) / (2 * eps)
+        if abs(auto - fd) > GRADIENT_SCALE_TOLERANCE * max(abs(fd), abs(auto)) + 1e-4:
+            ratio = f"{auto / fd:.3g}x" if fd else "nonzero where the loss does not move"
+            raise _violate(key, f"{what}: autograd gives a directional derivative of {auto:.4g} where a central "
+                           f"finite difference of the same loss gives {fd:.4g} ({ratio}): the gradient is scaled, or "
+                           "part of the graph is detached while the values stay the same (a straight-through "
+                           "trick, x.detach() + s * (x - x.detach()), a view's features computed under no_grad)")
+
+    compare("a loss on latent_action_states along latent_action_queries", [adapter.latent_action_queries],
+            ("latent_action_states",), batch)
+    compare("a loss on flow_states along flow_queries", [adapter.flow_queries], ("flow_states",), batch)
+    vision = _vision_parameters(adapter)
+    both = ("latent_action_states", "flow_states")
+    compare("a loss on both query groups along the vision parameters, every view present", vision, both, batch)
+    optional = [v for v in batch.images if v != "main"]
+    if optional:  # the main view alone: its own contribution, which the full batch could hide
+        main_only = CanonicalBatch(batch.instructions, batch.images,
+                                   {v: torch.zeros(batch.batch_size, dtype=torch.bool) for v in optional})
+        compare("a loss on both query groups along the vision parameters, the main view alone", vision, both,
+                main_only)
 
 
 def check_training_smoke(subject: ContractSubject, examples: int) -> dict[str, Any]:

@@ -16,6 +16,12 @@ from hypothesis import strategies as st
 from wamcore.adapter import BackboneAdapter, BackboneOutput, CanonicalBatch
 from wamcore.contract.clauses._base import (
     ContractSubject,
+    DistinctiveRNG,
+    defaults_changed,
+    restore_defaults,
+    rng_changed,
+    rng_state,
+    torch_defaults,
     _call,
     _drawn_one,
     _forward,
@@ -27,62 +33,9 @@ from wamcore.contract.clauses._base import (
 from wamcore.contract.strategies import BatchRecipe, batch_recipes
 
 
-def _rng_state() -> tuple:
-    return torch.get_rng_state(), random.getstate(), np.random.get_state()
-
-
-class _DistinctiveRNG:
-    """Global generators in a state no plain ``manual_seed(k)`` recreates (so an adapter that
-    reseeds is seen), restored afterwards (the check leaves the caller's state alone)."""
-
-    def __enter__(self):
-        self.saved = _rng_state()
-        torch.manual_seed(0x5EED)
-        torch.rand(7)
-        random.seed(0x5EED)
-        random.random()
-        np.random.seed(0x5EED)
-        np.random.random_sample(7)
-        return self
-
-    def __exit__(self, *exc):
-        torch.set_rng_state(self.saved[0])
-        random.setstate(self.saved[1])
-        np.random.set_state(self.saved[2])
-        return False
-
-
-def _rng_changed(before: tuple) -> str | None:
-    now = _rng_state()
-    if not torch.equal(before[0], now[0]):
-        return "torch's global CPU generator"
-    if before[1] != now[1]:
-        return "Python's random module"
-    if any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(before[2], now[2])):
-        return "numpy's global random state"
-    return None
-
-
-def _torch_defaults() -> dict[str, Any]:
-    return {"default dtype": torch.get_default_dtype(), "grad mode": torch.is_grad_enabled(),
-            "threads": torch.get_num_threads(), "deterministic algorithms": torch.are_deterministic_algorithms_enabled(),
-            "float32 matmul precision": torch.get_float32_matmul_precision(),
-            "anomaly detection": torch.is_anomaly_enabled(), "inference mode": torch.is_inference_mode_enabled()}
-
-
-def _restore_defaults(saved: dict[str, Any]) -> None:
-    torch.set_default_dtype(saved["default dtype"])
-    torch.set_grad_enabled(saved["grad mode"])
-    torch.set_num_threads(saved["threads"])
-    torch.use_deterministic_algorithms(saved["deterministic algorithms"])
-    torch.set_float32_matmul_precision(saved["float32 matmul precision"])
-    torch.set_anomaly_enabled(saved["anomaly detection"])
-
-
-def _defaults_changed(before: dict[str, Any]) -> str | None:
-    now = _torch_defaults()
-    diff = [f"{k} {before[k]} -> {now[k]}" for k in before if now[k] != before[k]]
-    return ", ".join(diff) or None
+# shared with every build path and every clause (_base); the old names stay importable
+_rng_state, _DistinctiveRNG, _rng_changed = rng_state, DistinctiveRNG, rng_changed
+_torch_defaults, _restore_defaults, _defaults_changed = torch_defaults, restore_defaults, defaults_changed
 
 
 def _check_global_defaults(subject: ContractSubject) -> None:
@@ -132,9 +85,10 @@ def check_no_hidden_state(subject: ContractSubject, examples: int) -> dict[str, 
     _check_global_defaults(subject)
     with _DistinctiveRNG():
         before = _rng_state()
-        first = _call("building the adapter", subject.build, seed=subject.seed + 11, fresh=True)
-        second = _call("building the adapter", subject.build, seed=subject.seed + 11, fresh=True)
-        other = _call("building the adapter", subject.build, seed=subject.seed + 12, fresh=True)
+        # at a core width other than the backbone's, so the alignment projection is built too
+        first = _call("building the adapter", subject.build, seed=subject.seed + 11, core_width=24, fresh=True)
+        second = _call("building the adapter", subject.build, seed=subject.seed + 11, core_width=24, fresh=True)
+        other = _call("building the adapter", subject.build, seed=subject.seed + 12, core_width=24, fresh=True)
         where = _rng_changed(before)
     _same_seed_same_adapter(first, second, "no_hidden_state")
     if where:

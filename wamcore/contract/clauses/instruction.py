@@ -6,6 +6,7 @@ from typing import Any
 
 import torch
 from hypothesis import given, note
+from torch import nn
 
 from wamcore.adapter import MAIN_VIEW, BackboneAdapter, BackboneOutput, BatchError, CanonicalBatch
 from wamcore.contract.clauses._base import (
@@ -208,24 +209,74 @@ def _state_change(before: dict[str, Any], after: dict[str, Any]) -> str | None:
     return None
 
 
+def find_tokenizers(adapter: BackboneAdapter) -> dict[str, Any]:
+    """Every transformers tokenizer the adapter can reach, by where it was found: its own
+    attributes and its modules', processors and namespaces inside them, and the closures of
+    functions it keeps (a tokenizer held only by a lambda or a bound method is still the one
+    it calls). Not by the name ``tokenizer``."""
+    import functools
+    import types
+
+    from transformers import PreTrainedTokenizerBase
+
+    found: dict[int, tuple[str, Any]] = {}
+    seen: set[int] = set()
+    stack: list[tuple[Any, str, int]] = [(vars(m), f"adapter.{n}" if n else "adapter", 0)
+                                         for n, m in adapter.named_modules()]
+    while stack:
+        obj, path, depth = stack.pop()
+        if id(obj) in seen or depth > 5 or isinstance(obj, (str, bytes, int, float, torch.Tensor, type)):
+            continue
+        seen.add(id(obj))
+        if isinstance(obj, PreTrainedTokenizerBase):
+            found.setdefault(id(obj), (path, obj))
+            continue
+        if isinstance(obj, dict):
+            stack += [(v, f"{path}.{k}" if isinstance(k, str) else f"{path}[{k!r}]", depth + 1)
+                      for k, v in obj.items() if k not in ("_parameters", "_buffers", "_modules")]
+        elif isinstance(obj, (list, tuple, set, frozenset)):
+            stack += [(v, f"{path}[{i}]", depth + 1) for i, v in enumerate(obj)]
+        elif isinstance(obj, types.MethodType):
+            stack.append((obj.__self__, f"{path}.__self__", depth + 1))
+        elif isinstance(obj, types.FunctionType):
+            cells = [c.cell_contents for c in (obj.__closure__ or ()) if _has_contents(c)]
+            stack += [(v, f"{path} (closure)", depth + 1) for v in cells]
+        elif isinstance(obj, functools.partial):
+            stack += [(v, f"{path} (partial)", depth + 1) for v in (obj.func, *obj.args, *obj.keywords.values())]
+        elif isinstance(obj, nn.Module):
+            continue  # every module is walked from named_modules()
+        elif hasattr(obj, "__dict__"):
+            stack.append((vars(obj), path, depth + 1))
+    return {path: tok for path, tok in sorted(found.values(), key=lambda pt: pt[0])}
+
+
+def _has_contents(cell) -> bool:
+    try:
+        cell.cell_contents
+    except ValueError:  # an empty cell
+        return False
+    return True
+
+
 def check_tokenizer_unchanged(subject: ContractSubject, examples: int) -> dict[str, Any]:
     import tempfile
 
     adapter = _call("building the adapter", subject.build, fresh=True)
-    tok = getattr(adapter, "tokenizer", None)
-    if tok is None or not hasattr(tok, "get_vocab"):
+    tokenizers = {p: t for p, t in find_tokenizers(adapter).items() if hasattr(t, "get_vocab")}
+    if not tokenizers:
         return {"tokenizer": "none"}
     views = adapter.supported_views
-    before = _tokenizer_state(tok)
+    before = {p: _tokenizer_state(t) for p, t in tokenizers.items()}
     texts = ["pick up the bowl", "<loc0001> <seg002> <image> put the mug\non the plate", "Open the drawer."]
     batch = BatchRecipe(tuple(texts[:2]), views, 32, 40, 2, None).build()
     ids = _call("prepare()", adapter.prepare, BatchRecipe((texts[1],), ("main",), 32, 40, 2, None).build()).input_ids
 
     def after(step: str) -> None:
-        change = _state_change(before, _tokenizer_state(tok))
-        if change:
-            raise _violate("tokenizer_unchanged", f"after {step} the adapter's tokenizer is not what it was after "
-                           f"construction: {change}. Building a processor on the adapter's tokenizer can add tokens or "
+        for path, tok in tokenizers.items():
+            change = _state_change(before[path], _tokenizer_state(tok))
+            if change:
+                raise _violate("tokenizer_unchanged", f"after {step} the adapter's tokenizer ({path}) is not what it "
+                           f"was after construction: {change}. Building a processor on the adapter's tokenizer can add tokens or "
                            "switch special-token behaviour on it (PaliGemma's adds 1,152 location tokens), so later "
                            "instructions tokenize differently; give the processor a copy (copy.deepcopy), or build "
                            "it once in build_backbone, and restore any setting you change temporarily")
@@ -249,4 +300,5 @@ def check_tokenizer_unchanged(subject: ContractSubject, examples: int) -> dict[s
     if not torch.equal(ids, again):
         raise _violate("tokenizer_unchanged", "the same instruction tokenizes differently after a few forwards: the "
                        "tokenizer or its settings changed on the way")
-    return {"tokenizer_length": before["length"], "reference_prompt": prompt is not None}
+    return {"tokenizers": ",".join(tokenizers), "tokenizer_length": max(b["length"] for b in before.values()),
+            "reference_prompt": prompt is not None}

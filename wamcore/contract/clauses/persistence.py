@@ -121,7 +121,8 @@ def check_pretrained(subject: ContractSubject, examples: int) -> dict[str, Any]:
         if pickled:
             raise _violate("pretrained", f"save_tiny_checkpoint wrote pickle files {pickled}")
         spec = BackboneSpec(adapter=cls.name, model=folder, seed=seed)
-        loaded = _call("building the adapter from the saved folder (backbone.model)", cls, spec).eval()
+        loaded = _call("building the adapter from the saved folder (backbone.model)", subject.construct, spec,
+                       "building the adapter from the saved folder (backbone.model)").eval()
         preset = _call("building the tiny preset", subject.build, hidden_size=32, seed=seed)
         ref = _repeatable(preset, batch, "pretrained")
         out = _forward(loaded, batch)
@@ -136,7 +137,7 @@ def check_pretrained(subject: ContractSubject, examples: int) -> dict[str, Any]:
         # weights: random builds the folder's architecture with fresh, seeded weights
         rnd_spec = BackboneSpec(adapter=cls.name, model=folder, weights="random", seed=seed + 7)
         try:
-            rnd = cls(rnd_spec).eval()
+            rnd = subject.construct(rnd_spec, "building the adapter with weights='random'").eval()
         except NotImplementedError as exc:
             raise _violate("pretrained", "backbone.weights='random' is not implemented: build the architecture from "
                            "the folder's config with weights drawn from spec.seed (benchmarks and parameter "
@@ -153,14 +154,16 @@ def check_pretrained(subject: ContractSubject, examples: int) -> dict[str, Any]:
                and not bool((ls[k] == ls[k].flatten()[0]).all())):
             raise _violate("pretrained", "weights='random' loaded the checkpoint's weights (the flag is ignored)")
         _forward(rnd, batch)
-        again = _call("building the adapter with weights='random' again", cls, rnd_spec)
+        again = _call("building the adapter with weights='random' again", subject.construct, rnd_spec,
+                      "building the adapter with weights='random' again")
         if any(not torch.equal(v, _backbone_state(again)[k]) for k, v in rs.items()):
             raise _violate("pretrained", "two weights='random' builds with the same spec.seed differ: draw the "
                            "weights from spec.seed (torch.random.fork_rng + manual_seed)")
         # weights: supplied builds the folder's architecture and loads none of its weights (an
         # export supplies every tensor); with the checkpoint's tensors it is the loaded adapter
         try:
-            sup = cls(BackboneSpec(adapter=cls.name, model=folder, weights="supplied", seed=seed + 11)).eval()
+            sup = subject.construct(BackboneSpec(adapter=cls.name, model=folder, weights="supplied", seed=seed + 11),
+                                    "building the adapter with weights='supplied'").eval()
         except NotImplementedError as exc:
             raise _violate("pretrained", "backbone.weights='supplied' is not implemented: build the architecture "
                            "from the folder's config, with its tokenizer and processor, and load no weights (an export "

@@ -123,7 +123,8 @@ def reference_rig(subject: ContractSubject, key: str) -> ReferenceRig:
     except Exception as exc:
         raise _violate(key, f"save_tiny_checkpoint raised {type(exc).__name__}: {exc}") from exc
     spec = BackboneSpec(adapter=cls.name, model=folder, seed=subject.seed + subject.CHECKPOINT_SEED_OFFSET)
-    adapter = _call("building the adapter from the tiny checkpoint (backbone.model)", cls, spec).eval()
+    adapter = _call("building the adapter from the tiny checkpoint (backbone.model)", subject.construct, spec,
+                    "building the adapter from the tiny checkpoint (backbone.model)").eval()
     probe = BatchRecipe(("open",), ("main",), 32, 32, 0, None).build()
     prompt = _call("reference_prompt()", adapter.reference_prompt, probe)
     if prompt is None:

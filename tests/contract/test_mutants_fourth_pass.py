@@ -1,0 +1,223 @@
+"""The fourth pass of the contract (issue 43): broken adapters in the classes the third pass
+missed, each caught with its clause named, and the base class's alignment seeded.
+
+Each mutant is a shipped adapter with one defect an author could plausibly make.
+"""
+
+import pytest
+import torch
+from torch import nn
+
+from wamcore.adapter import ALIGN_SEED_OFFSET, BackboneAdapter, BackboneOutput, PreparedInputs, images_for_sample
+from wamcore.contract import ContractSubject, ContractViolation, run_clause
+from wamcore_qwen3vl.adapter import Qwen3VLAdapter
+
+
+# --------------------------------------------------------------------------- global state, every build path
+
+
+class GlobalRNGAlignment(Qwen3VLAdapter):
+    """The base class before issue 43: the alignment nn.Linear drawn from torch's global generator."""
+
+    @staticmethod
+    def _seeded_linear(width_in, width_out, seed):
+        return nn.Linear(width_in, width_out)
+
+
+class SetsThreadsOnce(Qwen3VLAdapter):
+    """Pins torch's thread count once, on its first forward under no_grad ("for latency")."""
+
+    def forward(self, batch):
+        if not torch.is_grad_enabled() and not self.__dict__.get("_pinned"):
+            self.__dict__["_pinned"] = True
+            torch.set_num_threads(1)
+        return super().forward(batch)
+
+
+class SeedsOnFolderBuild(Qwen3VLAdapter):
+    """Seeds the global generator before growing the vocabulary, on the folder / hub path only."""
+
+    def register_placeholders(self):
+        if self.spec.preset is None:
+            torch.manual_seed(self.spec.seed)
+        return super().register_placeholders()
+
+
+# --------------------------------------------------------------------------- the tokenizer it really uses
+
+
+class TokenizerInAClosure(Qwen3VLAdapter):
+    """Keeps its tokenizer only inside an encode function (no ``adapter.tokenizer``), and the
+    processor it builds on the first prepare adds location tokens to it."""
+
+    def __init__(self, spec, layout=None, core_width=None):
+        super().__init__(spec, layout, core_width)
+        tok = self.__dict__.pop("tokenizer")
+        state = {"processor": False}
+
+        def encode(text):
+            if not state["processor"]:
+                state["processor"] = True
+                tok.add_tokens([f"<loc{i:04d}>" for i in range(16)])
+            return list(tok(text, add_special_tokens=False, split_special_tokens=True)["input_ids"])
+
+        self._encode = encode
+
+    def _instruction_ids(self, text):
+        return self.limit_instruction(self._encode(text), text)
+
+
+# --------------------------------------------------------------------------- batches, threads and modes
+
+
+class SortsByLength(Qwen3VLAdapter):
+    """From a batch of four on, sorts the samples by instruction length (less padding) and
+    undoes the sort with the permutation itself instead of its inverse."""
+
+    def forward(self, batch):
+        if batch.batch_size < 4:
+            return super().forward(batch)
+        order = sorted(range(batch.batch_size), key=lambda i: len(batch.instructions[i]))
+        out = super().forward(batch.select(order))
+        back = torch.tensor(order)  # the bug: argsort(order) would undo it
+        t, s = out.tokens[back], out.slices
+        return BackboneOutput(t, out.attention_mask[back], t[:, s.latent_action.as_slice()],
+                              t[:, s.flow.as_slice()], s, out.backbone_hidden[back])
+
+
+class KeepsPreparedOnSelf(Qwen3VLAdapter):
+    """Keeps prepare()'s result on self and reads it back in run_backbone."""
+
+    def prepare(self, batch):
+        self.__dict__["_prepared"] = super().prepare(batch)
+        return self._prepared
+
+    def run_backbone(self, prepared, inputs_embeds):
+        return super().run_backbone(self._prepared, inputs_embeds)
+
+
+class SkipsMaskInTrain(Qwen3VLAdapter):
+    """Leaves the padding mask out in train mode ("training batches are packed")."""
+
+    def run_backbone(self, prepared, inputs_embeds):
+        if self.training:
+            prepared = PreparedInputs(prepared.input_ids, torch.ones_like(prepared.attention_mask),
+                                      prepared.model_kwargs)
+        return super().run_backbone(prepared, inputs_embeds)
+
+
+# --------------------------------------------------------------------------- gradients of the right size
+
+
+class ScalesLatentGradient(Qwen3VLAdapter):
+    """Scales the latent-action states' gradient by 0.1 ("the latent loss dominates"); the
+    values are bitwise the same."""
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        s = out.slices
+        la = out.latent_action_states
+        la = la.detach() + 0.1 * (la - la.detach())
+        tokens = torch.cat([out.tokens[:, : s.latent_action.start], la, out.tokens[:, s.latent_action.stop:]], dim=1)
+        return BackboneOutput(tokens, out.attention_mask, tokens[:, s.latent_action.as_slice()],
+                              tokens[:, s.flow.as_slice()], s, out.backbone_hidden)
+
+
+class DetachesWristFeatures(Qwen3VLAdapter):
+    """Computes the wrist view's image features without a graph ("the wrist camera is only
+    context"); the main view's features flow, and every value is the same."""
+
+    def prepare(self, batch):
+        self.__dict__["_image_views"] = [v for i in range(batch.batch_size)
+                                         for v, _ in images_for_sample(batch, i, self.supported_views)]
+        return super().prepare(batch)
+
+    def run_backbone(self, prepared, inputs_embeds):
+        original, views = self.backbone.get_image_features, self._image_views
+
+        def features(*args, **kwargs):
+            out = original(*args, **kwargs)
+            cut = lambda feats: tuple(f.detach() if v == "wrist" else f for f, v in zip(feats, views))  # noqa: E731
+            out.pooler_output = cut(out.pooler_output)
+            out.deepstack_features = [cut(f) for f in out.deepstack_features]
+            return out
+
+        self.backbone.get_image_features = features
+        try:
+            return super().run_backbone(prepared, inputs_embeds)
+        finally:
+            del self.backbone.get_image_features
+
+
+MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInAClosure, SortsByLength,
+           KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures)
+for cls in MUTANTS:
+    cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
+
+
+CASES = [
+    (GlobalRNGAlignment, "no_hidden_state", 19, "building the adapter changed torch's global CPU generator"),
+    (GlobalRNGAlignment, "alignment", 7, "building the adapter changed torch's global CPU generator"),
+    (SetsThreadsOnce, "shapes", 1, "torch's global settings changed while the clause ran the adapter (threads"),
+    (SeedsOnFolderBuild, "pretrained", 16, "from the saved folder (backbone.model) changed torch's global CPU"),
+    (SeedsOnFolderBuild, "reference_inputs", 17, "from the tiny checkpoint (backbone.model) changed torch's global"),
+    (TokenizerInAClosure, "tokenizer_unchanged", 23, "(adapter._encode (closure)) is not what it was"),
+    (SortsByLength, "batch_independence", 3, "is not its own real-token pattern"),
+    (KeepsPreparedOnSelf, "concurrency", 25, "two forwards at once on one adapter"),
+    (SkipsMaskInTrain, "determinism_gradients", 4, "between train and eval mode"),
+    (ScalesLatentGradient, "determinism_gradients", 4, "along latent_action_queries: autograd gives"),
+    (DetachesWristFeatures, "determinism_gradients", 4, "along the vision parameters, every view present"),
+]
+
+
+@pytest.mark.parametrize("mutant, clause, number, detail", CASES,
+                         ids=[f"{c[0].__name__}-{c[1]}" for c in CASES])
+def test_mutant_fails_the_clause_it_breaks(mutant, clause, number, detail):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(threads, 2))  # so that pinning one thread is a change
+    try:
+        with pytest.raises(Exception) as info:
+            run_clause(clause, ContractSubject(mutant), examples=4)
+        assert torch.get_num_threads() == max(threads, 2)  # the suite restores what the adapter changed
+    finally:
+        torch.set_num_threads(threads)
+    message = str(info.value)
+    assert isinstance(info.value, ContractViolation), message
+    assert info.value.clause.key == clause
+    assert message.startswith(f"contract clause {number} ("), message
+    assert detail in message, message
+
+
+# --------------------------------------------------------------------------- the alignment layer
+
+
+def _alignment_problems(cls: type[BackboneAdapter]) -> list[str]:
+    """What is wrong with the alignment projection of ``cls`` at a core width other than the
+    backbone's: builds with one seed differ, a build moves the caller's generator, or the
+    seed does not reach it."""
+    problems = []
+    torch.manual_seed(123)
+    torch.rand(3)
+    caller = torch.get_rng_state()
+    a = cls(cls.tiny_spec(seed=5), core_width=24)
+    if not torch.equal(torch.get_rng_state(), caller):
+        problems.append("building moved the caller's generator")
+    b = cls(cls.tiny_spec(seed=5), core_width=24)
+    c = cls(cls.tiny_spec(seed=6), core_width=24)
+    if not isinstance(a.align, nn.Linear):
+        return ["no linear alignment"]
+    if not (torch.equal(a.align.weight, b.align.weight) and torch.equal(a.align.bias, b.align.bias)):
+        problems.append("two builds with the same seed differ")
+    if torch.equal(a.align.weight, c.align.weight):
+        problems.append("the seed does not reach the alignment")
+    return problems
+
+
+def test_the_alignment_is_drawn_from_the_adapters_seed_and_leaves_the_callers_generator():
+    assert _alignment_problems(Qwen3VLAdapter) == []
+    assert ALIGN_SEED_OFFSET not in (1, 2)  # the queries and grown embedding rows use those offsets
+
+
+def test_the_alignment_check_fails_the_pre_issue_43_base_class():
+    assert _alignment_problems(GlobalRNGAlignment) == ["building moved the caller's generator",
+                                                       "two builds with the same seed differ"]
