@@ -234,3 +234,78 @@ def test_a_server_with_other_weights_reports_another_digest(tiny_checkpoint, lea
     assert learned_policy.metadata()["weights_digest"].startswith("sha256:")
     assert other.metadata()["weights_digest"] != learned_policy.metadata()["weights_digest"]
     assert learned_policy.metadata()["weights"] == "raw"  # the tiny run kept no average
+
+
+def _tiny_spec(tmp_path):
+    from wamcore.eval.spec import EvalSpec, SuiteSpec
+
+    spec = EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=(0,), max_steps=8),), trials_per_task=1,
+                    render_cameras=True, render_size=64, policy_image_size=32, actions_per_chunk=4, hard_reset=False)
+    path = tmp_path / "spec.json"
+    path.write_text(spec.to_json())
+    return str(path)
+
+
+def test_eval_resume_against_a_server_now_serving_other_weights_is_refused(tmp_path, tiny_checkpoint,
+                                                                         learned_policy, capsys):
+    import json
+
+    from wamcore.cli.main import main
+
+    spec, out = _tiny_spec(tmp_path), tmp_path / "out"
+    args = ["--spec", spec, "--out", str(out), "--no-progress"]
+    server = PolicyServer(learned_policy, port=0, replan_steps=4).start()
+    try:
+        assert main(["eval", "--policy-url", server.url, *args]) == 0
+    finally:
+        server.stop()
+    saved = json.loads((out / "policy.json").read_text())["server"]
+    assert saved["weights_digest"] == learned_policy.weights_digest() and saved["source"] == learned_policy.source
+    assert saved["inference"] == learned_policy.metadata()["inference"]
+    results = (out / "results.jsonl").read_bytes()
+    assert results.count(b"\n") == 1
+
+    other = load_policy(tiny_checkpoint)
+    with torch.no_grad():
+        next(other.policy.parameters()).mul_(1.5)
+    other._digest = None
+    for policy, ok in ((other, False), (load_policy(tiny_checkpoint, inference={"chunk_ensemble": 0.25}), False),
+                       (learned_policy, True)):  # the same policy on another port: a server may move
+        server = PolicyServer(policy, port=0, replan_steps=4).start()
+        try:
+            rc = main(["eval", "--policy-url", server.url, *args])
+        finally:
+            server.stop()
+        err = capsys.readouterr().err
+        if ok:
+            assert rc == 0, err
+        else:
+            assert rc == 2 and "holds a different policy" in err and "server." in err, err
+    assert (out / "results.jsonl").read_bytes() == results  # nothing recorded is lost
+
+
+def test_eval_sends_an_api_key_only_when_asked(tmp_path, monkeypatch, caplog):
+    import logging
+
+    from wamcore.serve.client import client_api_key
+    from wamcore.serve.echo import EchoPolicy
+
+    monkeypatch.setenv("WAMCORE_API_KEY", "env-key-1")
+    keyed = PolicyServer(EchoPolicy(), port=0, api_key="env-key-1").start()
+    try:
+        assert client_api_key(keyed.url, None) is None  # the variable alone sends nothing
+        with pytest.raises(RemotePolicyError, match="wants an API key"):
+            RemotePolicy(keyed.url, api_key=client_api_key(keyed.url, None))
+        RemotePolicy(keyed.url, api_key=client_api_key(keyed.url, None, from_env=True)).close()
+    finally:
+        keyed.stop()
+    (tmp_path / "key").write_text("file-key\n")
+    with caplog.at_level(logging.WARNING, logger="wamcore.serve"):
+        assert client_api_key("ws://127.0.0.1:9", str(tmp_path / "key")) == "file-key"
+        assert client_api_key("wss://robot.lab:8000", str(tmp_path / "key")) == "file-key"
+        assert "plain text" not in caplog.text
+        client_api_key("ws://robot.lab:8000", str(tmp_path / "key"))
+    assert "sending the API key in plain text to robot.lab" in caplog.text
+    monkeypatch.delenv("WAMCORE_API_KEY")
+    with pytest.raises(Exception, match=r"--api-key-from-env: \$WAMCORE_API_KEY is not set"):
+        client_api_key("ws://127.0.0.1:9", None, from_env=True)

@@ -70,15 +70,15 @@ def run(args) -> int:
                               insecure=args.insecure, replan_steps=args.replan_steps, image_resize=args.image_resize)
     except (ValueError, TypeError) as exc:  # a --policy that names nothing loadable, or a bad flag
         raise UsageError(str(exc)) from exc
+    server.start()  # a port in use fails here at once (ServeError: exit 2)
+    print(f"serving {policy.metadata().get('name', args.policy)} on {server.url} ({args.protocol} protocol, "
+          f"{'API key required' if api_key else 'no API key'})", flush=True)
     if server.ensemble and args.protocol == "openpi":
         how = (f"clients without wamcore/step are counted {args.replan_steps} steps per call"
                if args.replan_steps else "clients must send wamcore/episode_id and wamcore/step, or the server "
                "needs --replan-steps N")
         print(f"chunk ensembling on (chunk_ensemble={server.ensemble}): {how}; a client running several episodes "
               f"on one connection sends {{'wamcore/reset': True}} between them (or reconnects)", flush=True)
-    server.start()  # a port in use fails here at once (ServeError: exit 2)
-    print(f"serving {policy.metadata().get('name', args.policy)} on {server.url} ({args.protocol} protocol, "
-          f"{'API key required' if api_key else 'no API key'})", flush=True)
     try:
         server._thread.join()
     except KeyboardInterrupt:
