@@ -149,8 +149,32 @@ class DetachesWristFeatures(Qwen3VLAdapter):
             del self.backbone.get_image_features
 
 
+# --------------------------------------------------------------------------- the spec's own fields varied
+
+
+class HardCodedImageBudget(Qwen3VLAdapter):
+    """Preprocesses at a hard-coded 64x64 pixel budget, whatever backbone.image_size says."""
+
+    def prepare(self, batch):
+        spec = self.spec
+        self.spec = spec.model_copy(update={"image_size": 64})
+        try:
+            return super().prepare(batch)
+        finally:
+            self.spec = spec
+
+
+class IgnoresQueryOrder(Qwen3VLAdapter):
+    """Injects the latent-action queries first whatever layout.order says (the placeholder
+    ids follow the layout, so every shape is right)."""
+
+    def query_embeddings(self):
+        return torch.cat([self.latent_action_queries, self.flow_queries], dim=0)
+
+
 MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInAClosure, SortsByLength,
-           KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures)
+           KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures, HardCodedImageBudget,
+           IgnoresQueryOrder)
 for cls in MUTANTS:
     cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
 
@@ -167,6 +191,8 @@ CASES = [
     (SkipsMaskInTrain, "determinism_gradients", 4, "between train and eval mode"),
     (ScalesLatentGradient, "determinism_gradients", 4, "along latent_action_queries: autograd gives"),
     (DetachesWristFeatures, "determinism_gradients", 4, "along the vision parameters, every view present"),
+    (HardCodedImageBudget, "image_size", 26, "the image budget does not follow the spec"),
+    (IgnoresQueryOrder, "attention_layout", 24, "under layout order='flow_first' the flow queries come first"),
 ]
 
 

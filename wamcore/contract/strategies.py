@@ -187,3 +187,19 @@ def hidden_sizes() -> st.SearchStrategy[int]:
 
 def core_widths() -> st.SearchStrategy[int]:
     return st.sampled_from([16, 24, 32, 64, 96])
+
+
+#: ``backbone.image_size`` values (each compared with its double): multiples of 16, the patch
+#: grid of most towers; an adapter refuses one it cannot tile with a SpecError naming the field
+SPEC_IMAGE_SIZES = (32, 48, 64)
+
+
+def spec_image_sizes() -> st.SearchStrategy[int]:
+    return st.sampled_from(SPEC_IMAGE_SIZES)
+
+
+def query_layouts() -> st.SearchStrategy:
+    """The default layout and one that changes both counts and the order (``flow_first``)."""
+    from wamcore.specs import QueryLayout
+
+    return st.sampled_from((QueryLayout(), QueryLayout(num_latent_action=3, num_flow=5, order="flow_first")))

@@ -7,7 +7,8 @@ and in the repository's tests against deliberately broken adapters.
 ========================  ===========================================================
 module                    clauses
 ========================  ===========================================================
-``shapes``                1 shapes, 2 query_influence, 7 alignment, 13 query_parameters, 24 attention_layout
+``shapes``                1 shapes, 2 query_influence, 7 alignment, 13 query_parameters, 24 attention_layout,
+                          26 image_size
 ``batch``                 3 batch_independence, 8 bad_input, 12 caller_batch
 ``instruction``           5 vocabulary_safety, 11 instruction, 23 tokenizer_unchanged
 ``views``                 10 view_masks, 22 container_order
@@ -48,6 +49,7 @@ from wamcore.contract.clauses.reference import check_model_inputs, check_referen
 from wamcore.contract.clauses.shapes import (
     check_alignment,
     check_attention_layout,
+    check_image_size,
     check_query_influence,
     check_query_parameters,
     check_shapes,
@@ -87,6 +89,7 @@ CLAUSES.update({
                check_attention_layout),
         Clause(25, "concurrency", "two forwards at once on one adapter each get their own result",
                check_concurrency),
+        Clause(26, "image_size", "backbone.image_size sets the image budget", check_image_size),
     ]
 })
 
@@ -97,7 +100,7 @@ DEFAULT_EXAMPLES = {"shapes": 8, "query_influence": 4, "batch_independence": 6, 
                     "truncation": 1, "pretrained": 1, "reference_inputs": 4, "freeze_groups": 1,
                     "no_hidden_state": 2, "model_inputs": 3,
                     "resources": 3, "container_order": 3, "tokenizer_unchanged": 1, "attention_layout": 2,
-                    "concurrency": 2}
+                    "concurrency": 2, "image_size": 3}
 
 
 def _find_violation(exc: BaseException, depth: int = 0) -> ContractViolation | None:

@@ -13,6 +13,7 @@ from wamcore.adapter import CanonicalBatch, torch_dtype
 from wamcore.contract.clauses._base import (
     LAYOUTS,
     ContractSubject,
+    ContractViolation,
     _call,
     _drawn_one,
     _max_diff,
@@ -293,4 +294,81 @@ def check_attention_layout(subject: ContractSubject, examples: int) -> dict[str,
         adapter.zero_grad(set_to_none=True)
 
     prop()
-    return {"groups_checked": checked[0]}
+    orders = _query_order(subject)
+    return {"groups_checked": checked[0], "orders": orders}
+
+
+def _query_order(subject: ContractSubject) -> str:
+    """Under either order of the layout (``flow_first`` too), the group placed first does not
+    move when only the other group's query embeddings change (it cannot see them through a
+    causal suffix), and the other group does: the adapter injects each group at its own slice."""
+    views = subject.adapter_cls.supported_views
+    batch = BatchRecipe(("put the bowl on the plate", "open"), views, 32, 40, 12, None).build()
+    done = []
+    for layout in (QueryLayout(), *(lay for lay in LAYOUTS if lay.order == "flow_first")):
+        adapter = _call("building the adapter", subject.build, layout=None if layout == QueryLayout() else layout)
+        first, second = (("latent_action", "flow") if layout.order == "latent_action_first"
+                         else ("flow", "latent_action"))
+        base = _repeatable(adapter, batch, "attention_layout")
+        param = getattr(adapter, f"{second}_queries")
+        saved = param.data.clone()
+        try:
+            param.data.mul_(-3.0).add_(0.5)
+            moved = _forward(adapter, batch)
+        finally:
+            param.data.copy_(saved)
+        a, b = getattr(base, f"{first}_states"), getattr(moved, f"{first}_states")
+        d = _max_diff(a, b)
+        if d > 1e-5 * (1.0 + float(a.float().abs().max())):
+            raise _violate("attention_layout", f"under layout order={layout.order!r} the {first} queries come first, "
+                           f"yet changing only the {second} query embeddings moves the {first} states by {d:.3g} "
+                           f"({d / _scale(a):.0%} of their scale): the queries are injected in another order than "
+                           "the layout's (query_embeddings() or the placeholder ids ignore layout.order)")
+        if _max_diff(getattr(base, f"{second}_states"), getattr(moved, f"{second}_states")) == 0.0:
+            raise _violate("attention_layout", f"under layout order={layout.order!r}, changing the {second} query "
+                           f"embeddings does not move the {second} states: they are not at the {second} slice")
+        done.append(layout.order)
+    return ",".join(done)
+
+
+# --------------------------------------------------------------------------- clause 26
+
+
+def check_image_size(subject: ContractSubject, examples: int) -> dict[str, Any]:
+    """``backbone.image_size`` is a budget the adapter honours: at twice the size a camera
+    frame gets more image tokens (a hard-coded budget gives the same count at every size)."""
+    from wamcore.contract.strategies import SPEC_IMAGE_SIZES
+    from wamcore.specs import SpecError
+
+    views = (subject.adapter_cls.supported_views[0],)
+    frame = BatchRecipe(("open the drawer",), views, 128, 160, 3, None, None, "scene").build()
+    compared: list[str] = []
+
+    def tokens(size: int) -> int | None:
+        try:
+            adapter = subject.build(image_size=size)
+        except SpecError as exc:
+            if "image_size" not in str(exc):
+                raise _violate("image_size", f"building with backbone.image_size={size} raised SpecError {exc} "
+                               "that does not name image_size") from exc
+            return None  # a size this backbone refuses, with a clear error
+        except ContractViolation:
+            raise
+        except Exception as exc:
+            raise _violate("image_size", f"building with backbone.image_size={size} raised "
+                           f"{type(exc).__name__}: {exc} (refuse a size with a SpecError naming image_size)") from exc
+        return int(_call("prepare()", adapter.prepare, frame).input_ids.shape[1])
+
+    # every size of the strategy (three builds each way are cheap; a draw could miss the one
+    # pair a backbone accepts)
+    for size in SPEC_IMAGE_SIZES:
+        _drawn_one()
+        small, large = tokens(size), tokens(2 * size)
+        if small is None or large is None:
+            continue
+        if large <= small:
+            raise _violate("image_size", f"a 128x160 frame gives {large} tokens at backbone.image_size={2 * size} and "
+                           f"{small} at {size}: the image budget does not follow the spec (a size hard-coded in "
+                           "prepare, the processor's default budget, or a tiling that ignores image_size)")
+        compared.append(f"{size}:{small}->{2 * size}:{large}")
+    return {"compared": ",".join(dict.fromkeys(compared)) or "none accepted"}
