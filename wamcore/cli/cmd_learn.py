@@ -12,9 +12,16 @@ def register(sub) -> None:
     r = own.add_parser("run", help="run recipe steps (default: all but own, in order)")
     r.add_argument("--out", required=True, help="recipe folder (dataset, frame cache, checkpoints, eval results)")
     r.add_argument("--size", default="cpu",
-                   help="cpu (the recipe), cpu_official_style (the target at its official slot), ci (every step, "
-                        "tiny) or a JSON/YAML file of RecipeSize fields")
-    r.add_argument("--steps", nargs="+", help="some of: record check stage1 stage2 eval own baseline plot (default: all but own)")
+                   help="cpu (the recipe), cpu_official_style (the target at its official slot), cpu_roam (issue "
+                        "39's val/test protocol, the target roaming over held-out slots; not yet measured), ci "
+                        "(every step, tiny) or a JSON/YAML file of RecipeSize fields")
+    r.add_argument("--steps", nargs="+", help="some of: record record_clean check stage1 stage2 eval val test own "
+                                              "baseline plot (default: all but own; with a protocol: record "
+                                              "record_clean check stage1 stage2 val test baseline plot)")
+    r.add_argument("--draw", type=int, default=None, metavar="K",
+                   help="full draw K of the size: its recording's placement seed and training seed move by K")
+    r.add_argument("--allow-test-reuse", action="store_true",
+                   help="let the test step evaluate past the ledger's limit (test_ledger.json counts it)")
     r.add_argument("--backbone", default="qwen3vl", help="adapter of the cpu preset (default qwen3vl)")
     r.add_argument("--ablate-subgoal", action="store_true",
                    help="the subgoal ablation: the expert reads h_t alone (own stage-2 folder, same data and seed)")
@@ -54,6 +61,12 @@ def register(sub) -> None:
                    help="held-out episodes, the last ones (default: data.val_episodes of the training run)")
     h.add_argument("--json-out", help="write the report here (atomically) as well as to stdout")
     h.set_defaults(func=health)
+    x = own.add_parser("index", help="generate INDEX.md and INDEX.json of a results folder (one row per evaluation)")
+    x.add_argument("root", nargs="?", default="results/learn", help="the results folder (default results/learn)")
+    x.set_defaults(func=index)
+    g = own.add_parser("ledger", help="the test ledger of a recipe run: how many test evaluations it has had")
+    g.add_argument("out", help="the recipe run's --out folder")
+    g.set_defaults(func=ledger)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -61,18 +74,42 @@ def run(args) -> int:
     from pydantic import ValidationError
 
     from wamcore.errors import UsageError, WamcoreError
-    from wamcore.learn.recipe import DEFAULT_STEPS, run_recipe
+    from wamcore.learn.recipe import load_size, run_recipe, with_draw
 
     try:
-        result = run_recipe(args.out, args.size, backbone=args.backbone, steps=tuple(args.steps or DEFAULT_STEPS),
+        size = load_size(args.size) if args.draw is None else with_draw(load_size(args.size), args.draw)
+        result = run_recipe(args.out, size, backbone=args.backbone, steps=tuple(args.steps) if args.steps else None,
                             ablate_subgoal=args.ablate_subgoal, mujoco_gl=args.mujoco_gl,
                             progress=not args.no_progress, stage2_stop_at=args.stage2_stop_at,
-                            overrides=args.overrides)
+                            overrides=args.overrides, allow_test_reuse=args.allow_test_reuse)
     except WamcoreError:
         raise
     except (ValueError, ValidationError, OSError, RuntimeError) as exc:  # a size, step or folder it cannot use
         raise UsageError(str(exc)) from exc
     print(json.dumps(result, indent=2, default=str))
+    return 0
+
+
+def index(args) -> int:
+    from wamcore.errors import UsageError
+    from wamcore.learn.index import write_index
+
+    try:
+        print(json.dumps(write_index(args.root), indent=2))
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from exc
+    return 0
+
+
+def ledger(args) -> int:
+    from pathlib import Path
+
+    from wamcore.errors import UsageError
+    from wamcore.eval.protocol import ledger_summary
+
+    if not Path(args.out).is_dir():
+        raise UsageError(f"{args.out}: no recipe run there")
+    print(json.dumps(ledger_summary(args.out), indent=2))
     return 0
 
 

@@ -22,12 +22,13 @@ evaluation suites, which is how a recording proves its placements held out.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from typing import Any, Sequence
 
 import numpy as np
-from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_validator
+from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_serializer, model_validator
 
 from wamcore.specs import StrictModel
 
@@ -75,6 +76,52 @@ class PlacementSpec(StrictModel):
     #: joint, drawn per trial: robosuite's own initialisation noise is 0.02, and libero_object's
     #: init states spread 0.018-0.021 per joint (libero_object_swap's all start at the nominal pose)
     robot_joint_noise: float = Field(default=0.0, ge=0.0, le=0.2)
+    #: slot maps (object -> the object whose official state-0 spot it takes) that no trial may
+    #: contain: held-out slot permutations (issue 39). A trial contains a map when every object
+    #: the map names takes the named slot; the permutation is redrawn until it contains none
+    exclude: tuple[dict[str, str], ...] = ()
+    #: every trial contains one of these maps (a validation set with the target at held-out
+    #: slots); needs shuffle_fraction 1
+    require: tuple[dict[str, str], ...] = ()
+    #: an object within this x-y distance (metres) of a slot's official spot is at that slot
+    #: (the check of a recording against ``exclude``); at least jitter * sqrt(2)
+    slot_radius: PositiveFloat = 0.05
+
+    @model_serializer(mode="wrap")
+    def _drop_unset_slot_maps(self, handler):
+        # left out when unused, so specs saved before the fields existed compare equal
+        data = handler(self)
+        if isinstance(data, dict):
+            for k in ("exclude", "require"):
+                if not data.get(k):
+                    data.pop(k, None)
+            if "exclude" not in data and "require" not in data and data.get("slot_radius") == 0.05:
+                data.pop("slot_radius", None)
+        return data
+
+    @model_validator(mode="after")
+    def _slot_maps_are_drawable(self) -> "PlacementSpec":
+        for field in ("exclude", "require"):
+            for i, m in enumerate(getattr(self, field)):
+                check_slot_map(m, self.shuffle, f"placements.{field}[{i}]")
+        if not (self.exclude or self.require):
+            return self
+        if self.require and self.shuffle_fraction < 1.0:
+            raise ValueError(f"placements.require: needs shuffle_fraction 1 (got {self.shuffle_fraction}); a trial that "
+                             "keeps every slot contains none of the required maps")
+        identity = {n: n for n in self.shuffle}
+        for i, m in enumerate(self.exclude):
+            if self.shuffle_fraction < 1.0 and contains_slots(identity, m):
+                raise ValueError(f"placements.exclude[{i}]: {m} is the official layout's, which every trial that keeps "
+                                 f"its slots (shuffle_fraction {self.shuffle_fraction} < 1) would record")
+        if self.jitter * math.sqrt(2) > self.slot_radius + 1e-12:
+            raise ValueError(f"placements.slot_radius: {self.slot_radius} m is under jitter * sqrt(2) = "
+                             f"{self.jitter * math.sqrt(2):.4f} m: a jittered object could leave its slot's radius")
+        if len(self.shuffle) <= 8 and not any(
+                allowed_slots(self, dict(zip(self.shuffle, p))) for p in itertools.permutations(self.shuffle)):
+            raise ValueError(f"placements.exclude / placements.require: no permutation of {list(self.shuffle)} "
+                             "satisfies them (and shuffle_derange)")
+        return self
 
     @model_validator(mode="after")
     def _shuffle_is_anchored(self) -> "PlacementSpec":
@@ -88,6 +135,39 @@ class PlacementSpec(StrictModel):
             raise ValueError(f"placements.shuffle_derange: needs at least two objects in placements.shuffle to move "
                              f"each off its slot, got {list(self.shuffle)}")
         return self
+
+
+def check_slot_map(m: dict[str, str], group: Sequence[str], field: str) -> None:
+    """A slot map names objects of the shuffle group, each at another group object's slot, no slot twice."""
+    if not m:
+        raise ValueError(f"{field}: empty; name at least one object and the slot it takes")
+    loose = sorted((set(m) | set(m.values())) - set(group))
+    if loose:
+        raise ValueError(f"{field}: {loose} are not in placements.shuffle {list(group)}; only the objects that trade "
+                         "slots have a slot the permutation decides")
+    if len(set(m.values())) != len(m):
+        raise ValueError(f"{field}: {m} puts two objects at one slot")
+
+
+def contains_slots(slots: dict[str, str], m: dict[str, str]) -> bool:
+    """Whether a trial's slot assignment (object -> whose slot it takes) contains the map ``m``."""
+    return all(slots.get(k) == v for k, v in m.items())
+
+
+def allowed_slots(spec: "PlacementSpec", slots: dict[str, str]) -> bool:
+    """Whether a shuffled trial may take this slot assignment (derangement, exclude, require)."""
+    if spec.shuffle_derange and any(slots[n] == n for n in spec.shuffle):
+        return False
+    if any(contains_slots(slots, m) for m in spec.exclude):
+        return False
+    return not spec.require or any(contains_slots(slots, m) for m in spec.require)
+
+
+def at_slots(placement: dict[str, Sequence[float]], m: dict[str, str], slot_xy: dict[str, Sequence[float]],
+             radius: float) -> bool:
+    """Whether a placement (object poses) holds the map ``m`` geometrically: every object it names
+    within ``radius`` (x-y) of the named slot's official spot (``slot_xy``: official state 0)."""
+    return all(k in placement and math.dist(placement[k][:2], slot_xy[v][:2]) <= radius for k, v in m.items())
 
 
 # --------------------------------------------------------------------------- scene access
@@ -229,8 +309,10 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
             if shuffles:  # a fresh permutation per try: some cannot fit (a wide object in a tight slot)
                 group = sorted(spec.shuffle)
                 perm = rng.permutation(len(group))
-                while spec.shuffle_derange and (perm == np.arange(len(group))).any():
-                    perm = rng.permutation(len(group))  # rejection: about e tries; stays on the tagged stream
+                # rejection (a derangement: about e tries; held-out maps): stays on the tagged stream,
+                # and draws exactly as before when no map is declared
+                while not allowed_slots(spec, dict(zip(group, (group[i] for i in perm)))):
+                    perm = rng.permutation(len(group))
                 slot.update(zip(group, (group[i] for i in perm)))
             state = base.copy()
             q = state[1:1 + nq]
@@ -261,6 +343,11 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
             sim.forward()
             if _object_contact(env, objects):
                 continue
+            for i, m in enumerate(spec.exclude):  # the last guard: a held-out layout is never handed to a recording
+                if at_slots({n: q[objects[n]:objects[n] + 2] for n in objects}, m,
+                            {n: base[1 + objects[n]:1 + objects[n] + 2] for n in objects}, spec.slot_radius):
+                    raise ValueError(f"placements.exclude[{i}]: task {task} trial {trial} would place {m} "
+                                     f"(within slot_radius {spec.slot_radius} m); refusing to record a held-out layout")
             out.append(state)
             break
         else:

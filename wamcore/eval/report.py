@@ -157,6 +157,11 @@ def build_report(results: str | Path, out: str | Path, compare: str | Path | Non
                     f"<td><code title='{_e(digest)}'>{_e(digest[:16])}</code></td>{video}</tr>")
     complete = summary.get("complete")
     expected = summary.get("expected_episodes")
+    from wamcore.eval.protocol import ledger_line
+
+    ledger = ledger_line(folder)  # issue 39: how often the run it belongs to has been evaluated on test
+    split = (f"; split <b>{_e(spec.split)}</b>" if spec.split else "") + (
+        f"; <span id='ledger'>{_e(ledger)}</span>" if ledger else "")
     page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
 <title>{_e(name)}: LIBERO rollout report</title><style>{_CSS}</style></head>
@@ -164,7 +169,7 @@ def build_report(results: str | Path, out: str | Path, compare: str | Path | Non
 <h1>{_e(name)}: LIBERO rollout report</h1>
 <p class="meta">results <code>{_e(folder)}</code>; policy <code>{_e(policy.get('policy', policy.get('url', '?')))}</code>;
 eval spec v{_e(getattr(spec, 'version', '?'))}, seed {_e(getattr(spec, 'seed', '?'))},
-{_e(spec.trials_per_task)} trials per task{'' if complete else f'; <b class="fails">incomplete: {len(records)} of {expected} episodes</b>'}</p>
+{_e(spec.trials_per_task)} trials per task{split}{'' if complete else f'; <b class="fails">incomplete: {len(records)} of {expected} episodes</b>'}</p>
 <div class="cards" id="pooled">
 <div class="card"><b data-count="successes">{p['successes']}</b><span>successes</span></div>
 <div class="card"><b data-count="episodes">{p['episodes']}</b><span>episodes</span></div>

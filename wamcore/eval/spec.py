@@ -85,13 +85,30 @@ class EvalSpec(StrictModel):
     binarize_gripper: bool = True
     clip_actions: bool = True
     placements: PlacementSpec | None = None
+    #: the named split these keys are (issue 39): ``test...`` keys are official init states,
+    #: ``val...`` keys fresh placements; None (left out of the saved spec) for unsplit specs
+    split: str | None = Field(default=None, pattern=r"^(val|test)[a-z0-9_]*$")
 
     @model_serializer(mode="wrap")
     def _drop_unset_placements(self, handler):
         data = handler(self)
-        if isinstance(data, dict) and data.get("placements") is None:
-            data.pop("placements", None)
+        if isinstance(data, dict):
+            for k in ("placements", "split"):
+                if data.get(k) is None:
+                    data.pop(k, None)
         return data
+
+    @model_validator(mode="after")
+    def _split_keys(self) -> "EvalSpec":
+        if self.split is None:
+            return self
+        if self.split.startswith("test") and self.placements is not None:
+            raise ValueError(f"split: {self.split!r} is a test split, whose keys are the official init states; "
+                             "placements must be unset")
+        if self.split.startswith("val") and self.placements is None:
+            raise ValueError(f"split: {self.split!r} is a validation split; without placements its keys would be the "
+                             "official init states, the test keys")
+        return self
 
     @model_validator(mode="after")
     def _unique_suites(self) -> "EvalSpec":

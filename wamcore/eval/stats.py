@@ -57,8 +57,9 @@ def _listed(keys: list, limit: int = 20) -> str:
 
 #: eval-spec fields that decide what is rendered, never what is simulated: rendering reads the
 #: MuJoCo state and writes none (tests/learn/test_placements_sim.py checks final-state digests),
-#: so a policy that reads no image may be evaluated without cameras and still pair
-OUTCOME_NEUTRAL_FIELDS = ("render_cameras",)
+#: so a policy that reads no image may be evaluated without cameras and still pair; ``split`` only
+#: names the keys (a test folder pairs with an older folder of the same official init states)
+OUTCOME_NEUTRAL_FIELDS = ("render_cameras", "split")
 
 
 def _only_suites(spec, names: Sequence[str], path: str | Path):

@@ -17,6 +17,15 @@ Steps (each resumes: rerunning with the same ``--out`` continues where it stoppe
 7. ``plot``: success against training steps (``success_vs_steps.png`` and ``.json``) from the
    evaluated checkpoints.
 
+A size with a validation / test protocol (issue 39: ``val`` sets and a declared
+``test_checkpoint``, ``cpu_roam``) runs instead: ``record``, ``record_clean`` (the same
+placements without noise injection, for the fair replay baseline), ``check`` (also: no recorded
+placement holds a ``held_out`` slot map, no validation layout coincides with the recording or
+the test keys), ``stage1``, ``stage2``, ``val`` (each validation set, checkpoint by checkpoint),
+``test`` (the official init states, once, at ``test_checkpoint``, counted in
+``test_ledger.json``), ``baseline`` (replays of the clean recording on test and val) and
+``plot``. Its ``eval`` step is an error: the official init states are the test keys.
+
 ``--ablate-subgoal`` trains the same recipe with ``condition_on_subgoal: false`` into its own
 folder (same seed, data and steps).
 """
@@ -28,15 +37,25 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, PositiveInt
+from pydantic import Field, NonNegativeInt, PositiveInt, model_validator
 
 from wamcore.errors import ConfigError
+from wamcore.eval.protocol import SlotMap, ValSplit, check_protocol_fields
 from wamcore.io import atomic_write_json
 from wamcore.specs import StrictModel
 
-STEPS = ("record", "check", "stage1", "stage2", "eval", "own", "baseline", "plot")
-#: what a run without ``--steps`` does: every step but ``own`` (rung 2 is asked for by name)
-DEFAULT_STEPS = tuple(s for s in STEPS if s != "own")
+STEPS = ("record", "record_clean", "check", "stage1", "stage2", "eval", "val", "test", "own", "baseline", "plot")
+#: what a run without ``--steps`` does: every step but ``own`` (rung 2 is asked for by name) and
+#: the protocol's steps
+DEFAULT_STEPS = ("record", "check", "stage1", "stage2", "eval", "baseline", "plot")
+#: ... and for a size with a validation / test protocol (``record_clean`` where it injects noise)
+PROTOCOL_STEPS = ("record", "record_clean", "check", "stage1", "stage2", "val", "test", "baseline", "plot")
+
+
+def default_steps(size: "RecipeSize") -> tuple[str, ...]:
+    if not size.has_protocol:
+        return DEFAULT_STEPS
+    return tuple(s for s in PROTOCOL_STEPS if s != "record_clean" or size.record_noise is not None)
 
 
 class RecipeSize(StrictModel):
@@ -108,6 +127,51 @@ class RecipeSize(StrictModel):
     stage2_start_at_gripper_changes: bool = False
     #: stage 2's EMA of the weights (``stage2.ema.decay``; None: off), which evaluation then uses
     ema_decay: float | None = Field(default=None, gt=0.0, lt=1.0)
+    # ---- the validation / test protocol (issue 39; wamcore.eval.protocol, docs/protocol.md)
+    #: slot maps no demonstration holds (the sampler redraws them, the check step proves it),
+    #: each naming the split that measures it
+    held_out: tuple[SlotMap, ...] = ()
+    #: an object within this distance (x-y, metres) of a slot's official spot is at that slot
+    slot_radius: float = Field(default=0.05, gt=0.0)
+    #: validation sets: fresh placements under seeds of their own, where every choice is made
+    val: tuple[ValSplit, ...] = ()
+    #: the stage-2 step the ``test`` step evaluates on the official init states, declared before
+    #: training (it is pinned in recipe.json like every trained field); None: no test step
+    test_checkpoint: PositiveInt | None = None
+    #: which full draw this is: the recording's placement seed and the training seed both move
+    #: by it (draw 0 is the size as declared)
+    draw: NonNegativeInt = 0
+
+    @property
+    def has_protocol(self) -> bool:
+        return bool(self.val) or self.test_checkpoint is not None
+
+    @property
+    def recording_seed(self) -> int:
+        return self.placement_seed + self.draw
+
+    @model_validator(mode="after")
+    def _protocol(self) -> "RecipeSize":
+        from wamcore.eval.placements import check_slot_map, contains_slots
+
+        check_protocol_fields(self.held_out, self.val, self.recording_seed)
+        identity = {n: n for n in self.shuffle}
+        for i, m in enumerate(self.held_out):
+            check_slot_map(m.slots, self.shuffle, f"held_out[{i}].slots")
+            if self.shuffle_fraction < 1.0 and contains_slots(identity, m.slots):
+                raise ValueError(f"held_out[{i}].slots: {m.slots} is the official layout's; every demonstration that "
+                                 f"keeps its slots (shuffle_fraction {self.shuffle_fraction}) would record it")
+        if (self.val or self.held_out) and self.test_checkpoint is None:
+            raise ValueError("test_checkpoint: a size with val sets or held_out maps declares the checkpoint its test "
+                             "step evaluates, before training")
+        if self.test_checkpoint is not None:
+            every, total, keep = self.checkpoint_every, self.stage2_steps, self.keep_checkpoints
+            first_kept = total - (keep - 1) * every
+            if self.test_checkpoint % every or self.test_checkpoint > total or self.test_checkpoint < first_kept:
+                raise ValueError(f"test_checkpoint: {self.test_checkpoint} is not a kept stage-2 checkpoint (multiples "
+                                 f"of checkpoint_every={every} from {max(every, first_kept)} to stage2_steps={total}, "
+                                 f"keep_checkpoints={keep})")
+        return self
 
 
 #: every object within +-3 cm of its official state-0 spot at its official yaw: official-style
@@ -119,7 +183,26 @@ OFFICIAL_STYLE = ("alphabet_soup_1", "basket_1", "butter_1", "cream_cheese_1", "
 _CPU_POLICY = {"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
                "expert": {"sample_temperature": 0.0, "chunk_ensemble": 0.5}}
 
+#: the graspable objects of libero_object task 0's scene (the basket is the container)
+GRASPABLE = ("alphabet_soup_1", "butter_1", "cream_cheese_1", "milk_1", "salad_dressing_1", "tomato_sauce_1")
+
 SIZES = {
+    # issue 39's protocol, not yet measured: the six graspable objects trade official slots (each
+    # jittered by up to 3 cm) in 3 of 4 demonstrations; the soup never at the butter's slot
+    # (libero_object_swap's layout, measured by test) nor at the salad dressing's (measured by
+    # val_heldout); the cpu size's recording and training levers otherwise
+    "cpu_roam": RecipeSize(demos_per_task=80, placement_seed=3000, anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03,
+                           shuffle=GRASPABLE, shuffle_fraction=0.75, robot_joint_noise=0.02,
+                           record_noise=(0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.0), record_actions_per_chunk=1,
+                           stage2_steps=4000, checkpoint_every=500, stage2_schedule="constant",
+                           eval_checkpoints=(2000,), ema_decay=0.999, stage2_start_frames=24, stage2_start_weight=4,
+                           policy=_CPU_POLICY,
+                           held_out=(SlotMap(name="swap", slots={"alphabet_soup_1": "butter_1"}, measured_by="test"),
+                                     SlotMap(name="soup_at_salad_dressing",
+                                             slots={"alphabet_soup_1": "salad_dressing_1"}, measured_by="val")),
+                           val=(ValSplit(name="val_train", seed=5000, trials=20, layouts="train"),
+                                ValSplit(name="val_heldout", seed=5001, trials=20, layouts="held_out")),
+                           test_checkpoint=4000),
     # results/learn/swap_layouts/record_noise: 80 official-style demonstrations, the soup and the
     # butter trading slots in half of them, recorded with noise injection (clean labels); the
     # first frames drawn 4x as often in stage 2. 76 minutes on 2 cores, all steps together
@@ -139,6 +222,13 @@ SIZES = {
                      val_episodes=0, checkpoint_every=2, warmup_steps=0, num_workers=0),
 }
 
+#: the committed result each named size was measured in (results/learn/...), None where no run
+#: of it is committed yet (tests check both: a measured size gives its result's run config)
+MEASURED = {"cpu": "swap_layouts/record_noise", "cpu_official_style": "final_official_style/constant_lr",
+            "cpu_roam": None, "ci": None}
+#: the size the results index compares every run with
+DEFAULT_SIZE = "cpu"
+
 
 def record_spec(size: RecipeSize):
     from wamcore.eval.placements import PlacementSpec
@@ -149,11 +239,40 @@ def record_spec(size: RecipeSize):
                                       max_steps=upstream_max_steps("libero_object")),),
                     trials_per_task=size.demos_per_task, render_size=size.render_size, **extra,
                     policy_image_size=size.image_size, hard_reset=False,
-                    placements=PlacementSpec(seed=size.placement_seed, anchored=size.anchored,
+                    placements=PlacementSpec(seed=size.recording_seed, anchored=size.anchored,
                                              yaw_range=size.yaw_range, jitter=size.jitter,
                                              shuffle=size.shuffle, shuffle_fraction=size.shuffle_fraction,
                                              shuffle_derange=size.shuffle_derange,
-                                             robot_joint_noise=size.robot_joint_noise))
+                                             robot_joint_noise=size.robot_joint_noise,
+                                             exclude=tuple(m.slots for m in size.held_out),
+                                             **({"slot_radius": size.slot_radius} if size.held_out else {})))
+
+
+def val_spec(size: RecipeSize, split: ValSplit):
+    """A validation set's keys: ``split.trials`` fresh placements per task under its own seed, from
+    the recording's distribution (``train``) or at the ``val`` held-out maps (``held_out``), with
+    the evaluation's chunking and cameras."""
+    from wamcore.eval.spec import EvalSpec
+
+    rec = record_spec(size)
+    placements = rec.placements.model_dump(mode="json") | {"seed": split.seed}
+    if split.layouts == "held_out":
+        placements |= {"shuffle_fraction": 1.0, "slot_radius": size.slot_radius,
+                       "require": [m.slots for m in size.held_out if m.measured_by == "val"],
+                       "exclude": [m.slots for m in size.held_out if m.measured_by != "val"]}
+    return EvalSpec.model_validate({**rec.model_dump(mode="json"), "trials_per_task": split.trials,
+                                    "render_cameras": True, "actions_per_chunk": eval_spec(size).actions_per_chunk,
+                                    "placements": placements, "split": split.name})
+
+
+def test_spec(size: RecipeSize):
+    """The test keys: the official init states of the evaluation suites (the ``learn`` keys)."""
+    from wamcore.eval.spec import EvalSpec
+
+    return EvalSpec.model_validate({**eval_spec(size).model_dump(mode="json"), "split": "test"})
+
+
+test_spec.__test__ = False  # not a pytest test when imported into a test module
 
 
 def own_spec(size: RecipeSize):
@@ -190,7 +309,7 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
     train_dir = out / ("train_no_subgoal" if ablate_subgoal else "train")
     lr = size.lr
     common = {"log_every": 10, "checkpoint_every": size.checkpoint_every, "keep_checkpoints": size.keep_checkpoints,
-              "seed": size.seed, "device": "cpu"}
+              "seed": size.seed + size.draw, "device": "cpu"}
     optim = {"warmup_steps": size.warmup_steps, "schedule": "cosine"}
     return with_overrides({
         "policy": policy.model_dump(mode="json"),
@@ -226,6 +345,16 @@ def load_size(ref: str) -> RecipeSize:
         raise ValueError(f"{ref}: invalid recipe size: {exc}") from exc
 
 
+def with_draw(size: RecipeSize, draw: int) -> RecipeSize:
+    """Full draw ``draw`` of a size (validated: a draw whose recording seed is a val seed is an error)."""
+    try:
+        return RecipeSize.model_validate({**size.model_dump(mode="json"), "draw": draw})
+    except ValueError as exc:
+        errors = getattr(exc, "errors", None)
+        why = "; ".join(e["msg"].removeprefix("Value error, ") for e in errors()) if callable(errors) else str(exc)
+        raise ValueError(f"--draw {draw}: {why}") from exc
+
+
 #: size fields a later call may change: they choose what is evaluated, not what is recorded or trained
 EVAL_ONLY_SIZE_FIELDS = frozenset({"eval_checkpoints", "curve_trials", "video_fps", "sim_workers", "num_workers"})
 
@@ -255,16 +384,17 @@ def check_same_recipe(path: Path, recipe: dict[str, Any]) -> None:
 
 
 def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str = "qwen3vl",
-               steps: tuple[str, ...] = DEFAULT_STEPS, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
+               steps: tuple[str, ...] | None = None, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
                progress: bool = True, stage2_stop_at: int | None = None,
-               overrides: list[str] | None = None) -> dict[str, Any]:
+               overrides: list[str] | None = None, allow_test_reuse: bool = False) -> dict[str, Any]:
     """Run the named recipe steps in order (each resumes); returns what each step reported.
 
     ``stage2_stop_at``: end stage 2 at that step (a checkpoint step) with the full run's config
     and schedule, so the run is the same run's prefix (an ablation compared at a checkpoint);
     a later call without it goes on to the end. ``overrides``: ``--set KEY=VALUE`` items of the
     run config (``stage2.optim.lr_expert=1e-4``, ``policy.expert.layers=6``), merged before any
-    step runs; the merged config is what training saves."""
+    step runs; the merged config is what training saves. ``steps`` None: :func:`default_steps`.
+    ``allow_test_reuse``: the ``test`` step may evaluate past the ledger's limit (it is counted)."""
     from wamcore.eval.record import RecordOptions, record_dataset
     from wamcore.eval.runner import run_eval
     from wamcore.scripted import make_scripted_policy
@@ -272,9 +402,18 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     from wamcore.train.stages import Stage1Runner, Stage2Runner
 
     cfg = load_size(size) if isinstance(size, str) else size
+    steps = default_steps(cfg) if steps is None else tuple(steps)
     unknown = [s for s in steps if s not in STEPS]
     if unknown:
         raise ValueError(f"steps: unknown {unknown}; choose from {list(STEPS)}")
+    if cfg.has_protocol and "eval" in steps:
+        raise ValueError("steps: eval evaluates the official init states, which are this size's test keys; with a "
+                         "protocol (size.val, size.test_checkpoint) choices are made by the val step and test is "
+                         "evaluated once by the test step")
+    protocol_only = [s for s in steps if s in ("val", "test", "record_clean") and not cfg.has_protocol]
+    if protocol_only:
+        raise ValueError(f"steps: {protocol_only} need a size with a protocol (size.val and size.test_checkpoint; "
+                         "--size cpu_roam)")
     out = Path(out)
     run = run_config(out, cfg, backbone, ablate_subgoal, overrides)  # a bad --set fails before any work
     record_spec(cfg)  # and so does a bad placement field (shuffle naming an object not anchored, say)
@@ -300,14 +439,33 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             make_scripted_policy(), record_spec(cfg), out / "dataset", workers=cfg.sim_workers,
             options=RecordOptions(camera_dtype=cfg.camera_dtype, action_noise=cfg.record_noise),
             progress=progress, mujoco_gl=mujoco_gl).items() if k != "eval"})
+    if "record_clean" in steps:  # the fair memorisation baseline's recording: the same placements, no noise
+        timed("record_clean", lambda: {k: v for k, v in record_dataset(
+            make_scripted_policy(), record_spec(cfg), out / "dataset_clean", workers=cfg.sim_workers,
+            options=RecordOptions(camera_dtype=cfg.camera_dtype), progress=progress,
+            mujoco_gl=mujoco_gl).items() if k != "eval"})
     if "check" in steps:
         from wamcore.eval.heldout import check_heldout
 
-        verdict = timed("check", lambda: check_heldout(out / "dataset", mujoco_gl=mujoco_gl))
+        def check():
+            verdict = check_heldout(out / "dataset", mujoco_gl=mujoco_gl)
+            if cfg.has_protocol:
+                from wamcore.eval.protocol import check_splits
+
+                verdict["protocol"] = check_splits(out / "dataset", cfg.held_out,
+                                                   {v.name: val_spec(cfg, v) for v in cfg.val}, cfg.slot_radius,
+                                                   mujoco_gl=mujoco_gl)
+                verdict["ok"] = verdict["ok"] and verdict["protocol"]["ok"]
+            return verdict
+
+        verdict = timed("check", check)
         atomic_write_json(out / "heldout.json", verdict)
-        if not verdict["ok"]:
+        if verdict["coincidences"]:
             raise RuntimeError(f"{out / 'heldout.json'}: recorded placements coincide with evaluation init states: "
                                f"{verdict['coincidences'][:5]}")
+        if not verdict["ok"]:
+            raise RuntimeError(f"{out / 'heldout.json'}: the recording breaks the protocol (size.held_out, size.val): "
+                               f"{verdict['protocol']['problems'][:5]}")
     if "stage1" in steps:
         timed("stage1", lambda: train(run, Stage1Runner(), progress=progress).last_metrics)
     if "stage2" in steps:
@@ -349,6 +507,61 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             return rows
 
         timed(f"eval_{tag}", evaluate)
+    if "val" in steps:
+        from wamcore.eval.protocol import provenance, write_provenance
+        from wamcore.policy.runtime import load_policy
+
+        def validate():
+            found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
+            if not found:
+                raise RuntimeError(f"{run.stage2.output_dir}: no stage-2 checkpoint to evaluate")
+            wanted = [max(found)] + sorted(set(cfg.eval_checkpoints) & set(found))
+            rows = {}
+            for split in cfg.val:
+                vspec = val_spec(cfg, split)
+                for step in dict.fromkeys(wanted):
+                    folder = out / "eval" / "val" / split.name / tag / f"step-{step:08d}"
+                    curve = step != max(found) and cfg.curve_trials is not None
+                    use = vspec.model_copy(update={"trials_per_task": min(cfg.curve_trials, split.trials)}) \
+                        if curve else vspec
+                    start = provenance()
+                    summary = run_eval(load_policy(found[step]), use, folder, workers=cfg.sim_workers,
+                                       video=step == max(found), video_fps=cfg.video_fps, progress=progress,
+                                       mujoco_gl=mujoco_gl,
+                                       policy_info={"policy": str(found[step]), "name": run.policy.name})
+                    write_provenance(folder, start)
+                    rows[f"{split.name}/{step}"] = summary["pooled"]
+            return rows
+
+        timed(f"val_{tag}", validate)
+    if "test" in steps:
+        from wamcore.eval.protocol import (
+            check_test_allowed,
+            close_test_evaluation,
+            open_test_evaluation,
+            provenance,
+            write_provenance,
+        )
+        from wamcore.policy.runtime import load_policy
+
+        def test():
+            step = cfg.test_checkpoint
+            check_test_allowed(out, tag, step, allow_test_reuse)  # first: a refused call touches nothing
+            found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
+            if step not in found:
+                raise RuntimeError(f"{run.stage2.output_dir}: no checkpoint step-{step:08d} (size.test_checkpoint) "
+                                   "to evaluate on test; train stage 2 to it first")
+            policy = load_policy(found[step])  # before the ledger counts anything: a bad checkpoint costs no test
+            entry, folder = open_test_evaluation(out, tag, step, allow_test_reuse)
+            start = provenance()
+            summary = run_eval(policy, test_spec(cfg), folder, workers=cfg.sim_workers, video=True,
+                               video_fps=cfg.video_fps, progress=progress, mujoco_gl=mujoco_gl,
+                               policy_info={"policy": str(found[step]), "name": run.policy.name})
+            write_provenance(folder, start)
+            close_test_evaluation(out, entry["n"], summary)
+            return {"folder": str(folder), "n": entry["n"], **summary["pooled"]}
+
+        timed(f"test_{tag}", test)
     if "own" in steps:
         from wamcore.policy.runtime import load_policy
 
@@ -363,7 +576,30 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             return {step: summary["pooled"]}
 
         timed(f"own_{tag}", own)
-    if "baseline" in steps:
+    if "baseline" in steps and cfg.has_protocol:
+        from wamcore.eval.policies import ReplayPolicy
+
+        def protocol_baselines():
+            # the fair memorisation baseline replays the clean recording of the same placements (a
+            # noise-injected recording's labels were executed with noise); not a policy choice, so
+            # the test ledger does not count it
+            source = out / ("dataset_clean" if cfg.record_noise is not None else "dataset")
+            if not source.is_dir():
+                raise RuntimeError(f"{source}: no clean recording for the replay baseline; run --steps record_clean")
+            suffix = "_clean" if cfg.record_noise is not None else ""
+            runs = [(f"test/replay_{m}{suffix}", m, test_spec(cfg)) for m in ("nearest", "first")]
+            runs += [(f"val/{v.name}/replay_nearest{suffix}", "nearest", val_spec(cfg, v)) for v in cfg.val]
+            rows = {}
+            for name, mode, use in runs:
+                policy = ReplayPolicy(source, mode, horizon=use.actions_per_chunk)
+                rows[name] = run_eval(policy, use.model_copy(update={"render_cameras": False}), out / "eval" / name,
+                                      workers=cfg.sim_workers, progress=progress, mujoco_gl=mujoco_gl,
+                                      policy_info={"policy": f"replay:{source}:{mode}",
+                                                   "name": f"replay-{mode}"})["pooled"]
+            return rows
+
+        timed("baseline", protocol_baselines)
+    elif "baseline" in steps:
         from wamcore.eval.policies import ReplayPolicy
 
         def baselines():
@@ -380,6 +616,10 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
         timed("baseline", baselines)
     if "plot" in steps:
         report["plot"] = plot_success_vs_steps(out)
+    if cfg.has_protocol:
+        from wamcore.eval.protocol import ledger_summary
+
+        report["test_ledger"] = ledger_summary(out)
     return {"out": str(out), "timings_s": timings, **report}
 
 
@@ -392,24 +632,29 @@ def plot_success_vs_steps(out: str | Path) -> dict[str, Any]:
 
     out = Path(out)
     points: dict[str, list[dict[str, Any]]] = {}
-    for tag in ("subgoal", "no_subgoal"):
-        for folder in sorted((out / "eval" / tag).glob("step-*")):
+    # the official keys' curve (sizes without a protocol) and each validation set's
+    arms = [(tag, out / "eval" / tag) for tag in ("subgoal", "no_subgoal")]
+    arms += [(f"{v.name}/{tag}", v / tag) for v in sorted((out / "eval" / "val").glob("val*"))
+             for tag in ("subgoal", "no_subgoal")]
+    for name, arm in arms:
+        for folder in sorted(arm.glob("step-*")):
             if not (folder / "results.jsonl").is_file():
                 continue
             rows = read_records(folder)
             for suite in sorted({r["suite"] for r in rows}):
                 got = [bool(r["success"]) for r in rows if r["suite"] == suite]
-                points.setdefault(f"{tag}/{suite}", []).append(
+                points.setdefault(f"{name}/{suite}", []).append(
                     {"step": int(folder.name.split("-")[1]), "episodes": len(got), "successes": sum(got),
                      "success_rate": sum(got) / len(got)})
     baselines = {}
-    for mode in ("nearest", "first"):
-        folder = out / "eval" / f"replay_{mode}"
+    replays = [(f"replay_{mode}", out / "eval" / f"replay_{mode}") for mode in ("nearest", "first")]
+    replays += [(f"{f.parent.name}/{f.name}", f) for f in sorted((out / "eval" / "val").glob("val*/replay_*"))]
+    for name, folder in replays:
         if (folder / "results.jsonl").is_file():
             rows = read_records(folder)
             for suite in sorted({r["suite"] for r in rows}):
                 got = [bool(r["success"]) for r in rows if r["suite"] == suite]
-                baselines[f"replay_{mode}/{suite}"] = sum(got) / len(got)
+                baselines[f"{name}/{suite}"] = sum(got) / len(got)
     if not points:
         raise RuntimeError(f"{out / 'eval'}: no evaluated checkpoint to plot (run the eval step first)")
     result = {"points": points, "baselines": baselines}
@@ -419,7 +664,7 @@ def plot_success_vs_steps(out: str | Path) -> dict[str, Any]:
     for name, pts in sorted(points.items()):
         pts = sorted(pts, key=lambda p: p["step"])
         ax.plot([p["step"] for p in pts], [100 * p["success_rate"] for p in pts], marker="o",
-                linestyle="-" if name.startswith("subgoal") else "--",
+                linestyle="--" if "no_subgoal" in name else "-",
                 label=f"{name} (n={pts[-1]['episodes']} at the last step)")
     for name, rate in sorted(baselines.items()):
         ax.axhline(100 * rate, linewidth=0.8, linestyle=":", color="grey")

@@ -1,0 +1,329 @@
+"""Issue 39's validation / test protocol without a simulator: held-out slot maps, validation
+sets, the test split, the test ledger, the protocol size and the generated results index."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from wamcore.eval.placements import PlacementSpec, allowed_slots, at_slots, contains_slots
+from wamcore.eval.protocol import (
+    LEDGER_FILE,
+    SlotMap,
+    TestReuseError,
+    ValSplit,
+    check_test_allowed,
+    close_test_evaluation,
+    ledger_summary,
+    open_test_evaluation,
+    read_ledger,
+    split_verdict,
+)
+from wamcore.eval.spec import EvalSpec, learn_spec
+from wamcore.learn.recipe import MEASURED, SIZES, RecipeSize, default_steps, record_spec, run_recipe, val_spec, with_draw
+from wamcore.learn.recipe import test_spec as make_test_spec
+
+ROOT = Path(__file__).resolve().parents[2]
+GROUP = ("alphabet_soup_1", "butter_1", "cream_cheese_1", "milk_1")
+ROAM = SIZES["cpu_roam"]
+
+
+def _pl(**kw):
+    base = dict(seed=1000, anchored=("basket_1", *GROUP), shuffle=GROUP, yaw_range=0.0, jitter=0.03)
+    return PlacementSpec(**{**base, **kw})
+
+
+# --------------------------------------------------------------------------- slot maps
+
+
+def test_slot_maps_that_cannot_be_held_out_are_errors_naming_the_field():
+    with pytest.raises(ValueError, match=r"placements.exclude\[0\].*'tomato_sauce_1'.*not in placements.shuffle"):
+        _pl(exclude=({"alphabet_soup_1": "tomato_sauce_1"},))
+    with pytest.raises(ValueError, match=r"placements.exclude\[0\].*two objects at one slot"):
+        _pl(exclude=({"alphabet_soup_1": "milk_1", "butter_1": "milk_1"},))
+    with pytest.raises(ValueError, match=r"placements.require: needs shuffle_fraction 1"):
+        _pl(require=({"alphabet_soup_1": "milk_1"},), shuffle_fraction=0.5)
+    with pytest.raises(ValueError, match=r"placements.exclude\[0\].*official layout's"):
+        _pl(exclude=({"alphabet_soup_1": "alphabet_soup_1"},), shuffle_fraction=0.5)
+    with pytest.raises(ValueError, match=r"placements.slot_radius"):
+        _pl(exclude=({"alphabet_soup_1": "milk_1"},), jitter=0.04)
+    everywhere = tuple({"alphabet_soup_1": s} for s in GROUP)
+    with pytest.raises(ValueError, match="no permutation"):
+        _pl(exclude=everywhere)
+    with pytest.raises(ValueError, match="no permutation"):  # required and excluded at once
+        _pl(require=({"alphabet_soup_1": "milk_1"},), exclude=({"alphabet_soup_1": "milk_1"},))
+
+
+@settings(max_examples=30, deadline=None)
+@given(perm=st.permutations(GROUP), target=st.sampled_from(GROUP[1:]))
+def test_a_held_out_map_is_never_allowed_and_a_required_one_always_held(perm, target):
+    slots = dict(zip(GROUP, perm))
+    held = {"alphabet_soup_1": target}
+    ex = _pl(exclude=(held,))
+    req = _pl(require=(held,), exclude=({"butter_1": "butter_1"},))
+    assert allowed_slots(ex, slots) == (slots["alphabet_soup_1"] != target)
+    assert allowed_slots(req, slots) == (slots["alphabet_soup_1"] == target and slots["butter_1"] != "butter_1")
+    # without maps nothing changes: only the derangement rejects (the sampler draws as before)
+    assert allowed_slots(_pl(), slots)
+    assert allowed_slots(_pl(shuffle_derange=True), slots) == all(slots[n] != n for n in GROUP)
+
+
+def test_at_slots_is_within_the_radius_of_the_named_slot():
+    slot_xy = {"alphabet_soup_1": [0.0, 0.0], "butter_1": [0.2, 0.0]}
+    near = {"alphabet_soup_1": [0.2 + 0.049, 0.0, 0.0, 0.0]}
+    assert at_slots(near, {"alphabet_soup_1": "butter_1"}, slot_xy, 0.05)
+    assert not at_slots({"alphabet_soup_1": [0.2 + 0.051, 0.0]}, {"alphabet_soup_1": "butter_1"}, slot_xy, 0.05)
+    assert contains_slots({"alphabet_soup_1": "butter_1", "butter_1": "alphabet_soup_1"}, {"alphabet_soup_1": "butter_1"})
+
+
+def test_unused_protocol_fields_leave_every_committed_eval_spec_as_saved():
+    # specs saved before the fields existed compare equal (resume, compare): no new key appears
+    saved = sorted((ROOT / "results" / "learn").rglob("eval_spec.json"))
+    assert len(saved) > 20
+    for path in saved:
+        dumped = EvalSpec.model_validate(json.loads(path.read_text())).model_dump(mode="json")
+        assert "split" not in dumped, path
+        assert not {"exclude", "require", "slot_radius"} & set(dumped.get("placements") or {}), path
+    assert "exclude" not in record_spec(SIZES["cpu"]).model_dump(mode="json")["placements"]
+
+
+# --------------------------------------------------------------------------- splits
+
+
+def test_val_sets_are_fresh_placements_and_test_the_official_init_states():
+    rec = record_spec(ROAM)
+    train, held = (val_spec(ROAM, v) for v in ROAM.val)
+    assert rec.placements.exclude == ({"alphabet_soup_1": "butter_1"}, {"alphabet_soup_1": "salad_dressing_1"})
+    assert {train.placements.seed, held.placements.seed}.isdisjoint({rec.placements.seed})
+    assert train.placements.model_copy(update={"seed": rec.placements.seed}) == rec.placements
+    assert held.placements.require == ({"alphabet_soup_1": "salad_dressing_1"},)
+    assert held.placements.exclude == ({"alphabet_soup_1": "butter_1"},) and held.placements.shuffle_fraction == 1.0
+    for v, s in zip(ROAM.val, (train, held)):
+        assert s.split == v.name and s.trials_per_task == v.trials and s.actions_per_chunk == 8 and s.render_cameras
+    test = make_test_spec(ROAM)
+    assert test.split == "test" and test.placements is None
+    assert test.model_dump(mode="json") == {**learn_spec().model_dump(mode="json"), "split": "test"}
+    with pytest.raises(ValueError, match="split: 'val_x' is a validation split"):
+        EvalSpec.model_validate({**learn_spec().model_dump(mode="json"), "split": "val_x"})
+    with pytest.raises(ValueError, match="split: 'test' is a test split"):
+        EvalSpec.model_validate({**train.model_dump(mode="json"), "split": "test"})
+
+
+def _roam(**kw):
+    return RecipeSize.model_validate({**ROAM.model_dump(mode="json"), **kw})
+
+
+def test_a_protocol_size_that_breaks_the_protocol_names_the_field():
+    val = [v.model_dump() for v in ROAM.val]
+    with pytest.raises(ValueError, match=r"val\[0\].seed: 3000 is the recording's placement seed"):
+        _roam(val=[{**val[0], "seed": 3000}, val[1]])
+    with pytest.raises(ValueError, match=r"--draw 2000: .*val\[0\].seed: 5000"):
+        with_draw(ROAM, 2000)
+    assert with_draw(ROAM, 2).recording_seed == 3002 and record_spec(with_draw(ROAM, 2)).placements.seed == 3002
+    with pytest.raises(ValueError, match=r"val\[0\].seed: 5000 is another"):
+        _roam(val=[val[0], {**val[1], "seed": 5000}])
+    keep = ROAM.held_out[1].model_dump()
+    with pytest.raises(ValueError, match=r"held_out\[0\].slots.*'basket_1'"):
+        _roam(held_out=[{"name": "x", "slots": {"alphabet_soup_1": "basket_1"}, "measured_by": "test"}, keep])
+    with pytest.raises(ValueError, match=r"held_out\[0\].slots.*official layout's"):
+        _roam(held_out=[{"name": "x", "slots": {"alphabet_soup_1": "alphabet_soup_1"}, "measured_by": "test"}, keep])
+    with pytest.raises(ValueError, match=r"val\[1\].layouts: 'held_out' needs"):
+        _roam(held_out=[ROAM.held_out[0].model_dump()])
+    with pytest.raises(ValueError, match="test_checkpoint: a size with val sets"):
+        _roam(test_checkpoint=None)
+    with pytest.raises(ValueError, match="test_checkpoint: 1000 is not a kept"):
+        _roam(test_checkpoint=1000)
+    with pytest.raises(ValueError, match="test_checkpoint: 4200 is not a kept"):
+        _roam(test_checkpoint=4200)
+    with pytest.raises(ValueError, match=r"held_out: names \['swap', 'swap'\]"):
+        _roam(held_out=[ROAM.held_out[0].model_dump()] * 2)
+    assert _roam(test_checkpoint=3500).test_checkpoint == 3500
+
+
+def test_a_protocol_size_runs_val_and_test_never_eval(tmp_path):
+    assert default_steps(ROAM) == ("record", "record_clean", "check", "stage1", "stage2", "val", "test", "baseline",
+                                   "plot")
+    assert "val" not in default_steps(SIZES["cpu"]) and "eval" in default_steps(SIZES["cpu"])
+    with pytest.raises(ValueError, match="steps: eval evaluates the official init states"):
+        run_recipe(tmp_path / "r", ROAM, steps=("eval",), progress=False)
+    with pytest.raises(ValueError, match=r"steps: \['test'\] need a size with a protocol"):
+        run_recipe(tmp_path / "c", SIZES["ci"], steps=("test",), progress=False)
+    assert not (tmp_path / "r").exists()  # refused before any folder is made
+
+
+def test_every_named_size_is_measured_or_marked_unmeasured():
+    assert set(MEASURED) == set(SIZES)
+    for name, folder in MEASURED.items():
+        if folder is not None:
+            assert (ROOT / "results" / "learn" / folder / "recipe.json").is_file(), name
+    # an unmeasured size claims no committed run: no recipe.json under results/learn has its size
+    unmeasured = {n: SIZES[n].model_dump(mode="json") for n, f in MEASURED.items() if f is None}
+    for path in (ROOT / "results" / "learn").rglob("recipe.json"):
+        size = json.loads(path.read_text()).get("size")
+        assert all(size != s for s in unmeasured.values()), path
+
+
+# --------------------------------------------------------------------------- the check's logic
+
+
+def test_split_verdict_finds_held_out_recordings_and_coinciding_val_layouts():
+    slots = {"alphabet_soup_1": [0.0, 0.0, 0, 0], "butter_1": [0.2, 0.0, 0, 0], "milk_1": [0.0, 0.3, 0, 0]}
+    swap = SlotMap(name="swap", slots={"alphabet_soup_1": "butter_1"}, measured_by="test")
+    own = {"alphabet_soup_1": [0.01, 0.0, 0, 0], "butter_1": [0.2, 0.01, 0, 0], "milk_1": [0.0, 0.3, 0, 0]}
+    swapped = {"alphabet_soup_1": [0.21, 0.0, 0, 0], "butter_1": [0.0, 0.01, 0, 0], "milk_1": [0.0, 0.3, 0, 0]}
+    rec = [{"key": "r/0/0", "task": 0, "placement": own}, {"key": "r/0/1", "task": 0, "placement": swapped}]
+    tests = {("libero_object", 0): [slots]}
+    fresh = {"alphabet_soup_1": [0.0, 0.3, 0, 0], "butter_1": [0.2, 0.0, 0, 0], "milk_1": [0.0, 0.0, 0, 0]}
+    val = {"val_a": {"seed": 5000, "require": [{"alphabet_soup_1": "milk_1"}],
+                     "layouts": [{"key": "val_a/0/0", "task": 0, "placement": fresh}]}}
+    good = split_verdict(rec[:1], {0: slots}, tests, val, [swap], 0.05)
+    assert good["ok"] and good["problems"] == [] and good["val"]["val_a"]["min_distance_to_recording_m"] > 0.2
+    bad = split_verdict(rec, {0: slots}, tests, val, [swap], 0.05)
+    assert bad["recorded_held_out"] == [{"key": "r/0/1", "held_out": "swap"}] and not bad["ok"]
+    assert "held_out 'swap': recorded in r/0/1" in bad["problems"]
+    # a val layout within 1 cm of the recording and of a test init state, and one without its map
+    copies = {"val_b": {"seed": 5001, "require": [{"alphabet_soup_1": "milk_1"}],
+                        "layouts": [{"key": "val_b/0/0", "task": 0, "placement": own}]}}
+    got = split_verdict(rec[:1], {0: slots}, tests, copies, [swap], 0.05)
+    assert got["val"]["val_b"]["coincide_with_recording"] and got["val"]["val_b"]["coincide_with_test"]
+    assert got["val"]["val_b"]["without_required_map"] == ["val_b/0/0"]
+    assert any("coincides with test key libero_object/0/0" in p for p in got["problems"])
+    assert any("coincides with the recording's" in p for p in got["problems"])
+
+
+# --------------------------------------------------------------------------- the test ledger
+
+
+def test_the_ledger_counts_each_test_evaluation_once_and_refuses_a_second(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    entry, folder = open_test_evaluation(run, "subgoal", 4000)
+    assert entry["n"] == 1 and folder == run / "eval/test/subgoal/01-step-00004000"
+    # an interrupted evaluation resumes in its folder and is not counted again
+    again, folder2 = open_test_evaluation(run, "subgoal", 4000)
+    assert again["n"] == 1 and folder2 == folder and len(read_ledger(run)["evaluations"]) == 1
+    summary = {"suites": [{"suite": "libero_object", "successes": 3, "episodes": 4}]}
+    close_test_evaluation(run, 1, summary)
+    saved = (run / LEDGER_FILE).read_bytes()
+    for arm, step in (("subgoal", 4000), ("subgoal", 3500), ("no_subgoal", 4000)):
+        with pytest.raises(TestReuseError, match=r"test_ledger.json: evaluations: .*1 test evaluation\(s\) of its limit 1"
+                                                 r".*--allow-test-reuse"):
+            open_test_evaluation(run, arm, step)
+        assert (run / LEDGER_FILE).read_bytes() == saved  # nothing recorded lost or changed
+    second, f2 = open_test_evaluation(run, "subgoal", 3500, allow_test_reuse=True)
+    assert second["n"] == 2 and f2.name == "02-step-00003500" and second["allow_test_reuse"] is True
+    got = ledger_summary(run)
+    assert got["test_evaluations"] == 2 and got["evaluations"][0]["results"] == {"libero_object": [3, 4]}
+    assert got["evaluations"][0]["finished"] and not got["evaluations"][1]["finished"]
+    (run / LEDGER_FILE).write_text("{not json")
+    with pytest.raises(TestReuseError, match="unreadable"):
+        check_test_allowed(run, "subgoal", 4000)
+    assert (run / LEDGER_FILE).read_text() == "{not json"
+
+
+def test_a_test_step_past_the_ledger_is_refused_before_anything_runs(tmp_path, capsys):
+    from wamcore.cli.main import main
+
+    size = RecipeSize.model_validate({**SIZES["ci"].model_dump(mode="json"), "test_checkpoint": 4})
+    out = tmp_path / "run"
+    with pytest.raises(RuntimeError, match=r"no checkpoint step-00000004 \(size.test_checkpoint\)"):
+        run_recipe(out, size, steps=("test",), progress=False)
+    assert not (out / LEDGER_FILE).exists()  # a checkpoint missing costs no test evaluation
+    open_test_evaluation(out, "subgoal", 4)
+    close_test_evaluation(out, 1, {"suites": []})
+    saved = (out / LEDGER_FILE).read_bytes()
+    size_file = tmp_path / "size.json"
+    size_file.write_text(size.model_dump_json())
+    assert main(["learn", "run", "--out", str(out), "--size", str(size_file), "--steps", "test", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "test_ledger.json: evaluations" in err and "--allow-test-reuse" in err
+    assert (out / LEDGER_FILE).read_bytes() == saved and not (out / "timings.json").exists()
+    # with reuse allowed it gets past the ledger (to the missing checkpoint here) and counts nothing yet
+    assert main(["learn", "run", "--out", str(out), "--size", str(size_file), "--steps", "test", "--no-progress",
+                 "--allow-test-reuse"]) == 2
+    assert "size.test_checkpoint" in capsys.readouterr().err and (out / LEDGER_FILE).read_bytes() == saved
+    assert main(["learn", "ledger", str(out)]) == 0
+    assert json.loads(capsys.readouterr().out)["test_evaluations"] == 1
+
+
+# --------------------------------------------------------------------------- the results index
+
+
+def _folder(path: Path, spec: EvalSpec, outcomes: dict[str, list[int]], policy: dict, prov: dict | None = None):
+    path.mkdir(parents=True)
+    (path / "eval_spec.json").write_text(spec.to_json())
+    (path / "policy.json").write_text(json.dumps(policy))
+    path.joinpath("results.jsonl").write_text("".join(
+        json.dumps({"suite": s, "task": 0, "episode": i, "success": bool(ok), "steps": 1, "error": None}) + "\n"
+        for s, oks in outcomes.items() for i, ok in enumerate(oks)))
+    if prov is not None:
+        (path / "provenance.json").write_text(json.dumps(prov))
+
+
+def test_the_results_index_is_generated_from_each_folders_files(tmp_path, capsys):
+    from wamcore.cli.main import main
+
+    root = tmp_path / "results" / "learn"
+    new = root / "roam" / "draw0"
+    new.mkdir(parents=True)
+    (new / "recipe.json").write_text(json.dumps({"size": ROAM.model_dump(mode="json"), "backbone": "qwen3vl",
+                                                 "overrides": []}))
+    test = make_test_spec(ROAM).model_copy(update={"trials_per_task": 2})
+    prov = {"start": {"date": "2027-01-02T03:04:05Z", "load_avg": [2.1, 2, 2], "code_commit": "abcdef123456",
+                      "code_dirty": False}, "end": {"load_avg": [2.5, 2, 2]}}
+    _folder(new / "eval/test/subgoal/01-step-00004000", test,
+            {"libero_object": [1, 1], "libero_object_swap": [0, 1]}, {"name": "learn-qwen3vl", "policy":
+                                                                       "run/step-00004000"}, prov)
+    open_test_evaluation(new, "subgoal", 4000)
+    _folder(new / "eval/val/val_heldout/subgoal/step-00004000", val_spec(ROAM, ROAM.val[1]).model_copy(
+        update={"trials_per_task": 3}), {"libero_object": [1, 0, 0]}, {"name": "learn-qwen3vl"})
+    old = root / "old"
+    old.mkdir()
+    (old / "size.json").write_text(SIZES["cpu"].model_copy(update={"demos_per_task": 40}).model_dump_json())
+    _folder(old / "eval/subgoal/step-00003000", learn_spec().model_copy(update={"trials_per_task": 1}),
+            {"libero_object": [1]}, {"name": "learn-qwen3vl", "policy": "x/step-00003000"})
+    _folder(old / "eval/replay_nearest", learn_spec().model_copy(update={"trials_per_task": 1}),
+            {"libero_object": [0]}, {"name": "replay-nearest", "policy": "replay:x:nearest"})
+    assert main(["learn", "index", str(root)]) == 0
+    rows = {r["folder"]: r for r in json.loads((root / "INDEX.json").read_text())["rows"]}
+    t = rows["roam/draw0/eval/test/subgoal/01-step-00004000"]
+    assert t["split"] == "test" and t["success"] == {"libero_object": [2, 2], "libero_object_swap": [1, 2]}
+    assert t["test_ledger"] == "1 (limit 1)" and t["date"] == "2027-01-02T03:04:05Z"
+    assert t["machine_load"] == "2.1-2.5" and t["code_commit"] == "abcdef1" and t["keys"].endswith("x2")
+    assert t["differs_from_default"].startswith("= size cpu_roam: ") and "held_out=" in t["differs_from_default"]
+    v = rows["roam/draw0/eval/val/val_heldout/subgoal/step-00004000"]
+    assert v["split"] == "val_heldout" and v["success"] == {"libero_object": [1, 3]} and v["date"] == "uncommitted"
+    o = rows["old/eval/subgoal/step-00003000"]
+    assert o["differs_from_default"] == "demos_per_task=40" and o["split"].startswith("test keys")
+    assert o["test_ledger"] == "no ledger (1 policy evaluations of this run on the official keys)"
+    assert o["machine_load"] == "not recorded" and o["policy"] == "learn-qwen3vl step-00003000"
+    md = (root / "INDEX.md").read_text()
+    assert "wamcore learn index results/learn" in md and md.count("\n| `") == 4
+    assert "| 1 (limit 1) |" in md
+
+
+def test_the_committed_results_index_is_the_generated_one():
+    from wamcore.learn.index import index_rows, render_markdown
+
+    root = ROOT / "results" / "learn"
+    rows = index_rows(root)
+    assert json.loads((root / "INDEX.json").read_text())["rows"] == rows, "rerun: wamcore learn index results/learn"
+    assert (root / "INDEX.md").read_text() == render_markdown(rows, "results/learn")
+
+
+def test_the_report_shows_the_split_and_the_runs_test_ledger(tmp_path):
+    from wamcore.eval.report import build_report
+
+    run = tmp_path / "run"
+    folder = run / "eval/test/subgoal/01-step-00004000"
+    _folder(folder, make_test_spec(ROAM).model_copy(update={"trials_per_task": 1}),
+            {"libero_object": [1], "libero_object_swap": [0]}, {"name": "learn-qwen3vl", "policy": "p"})
+    page = build_report(folder, tmp_path / "rep").read_text()
+    assert "split <b>test</b>" in page and "test ledger" not in page  # no ledger yet: nothing claimed
+    open_test_evaluation(run, "subgoal", 4000)
+    page = build_report(folder, tmp_path / "rep2").read_text()
+    assert "test ledger of this run: 1 test evaluation(s), limit 1" in page
