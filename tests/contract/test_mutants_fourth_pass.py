@@ -172,9 +172,61 @@ class IgnoresQueryOrder(Qwen3VLAdapter):
         return torch.cat([self.latent_action_queries, self.flow_queries], dim=0)
 
 
+# --------------------------------------------------------------------------- four classes of the earlier batch
+
+
+class BlankKeepsPrevious(Qwen3VLAdapter):
+    """Answers a blank or whitespace-only instruction with the previous instruction ("the
+    operator did not change the task")."""
+
+    def _instruction_ids(self, text):
+        if text.strip():
+            self.__dict__["_previous"] = text
+        else:
+            text = self.__dict__.get("_previous", text)
+        return super()._instruction_ids(text)
+
+
+class _FirstFeatures(nn.Module):
+    """The first ``width`` features, zero-padded where the backbone is narrower."""
+
+    def __init__(self, width):
+        super().__init__()
+        self.width = width
+
+    def forward(self, h):
+        if h.shape[-1] >= self.width:
+            return h[..., : self.width]
+        return torch.nn.functional.pad(h, (0, self.width - h.shape[-1]))
+
+
+class ParameterFreeAlignment(Qwen3VLAdapter):
+    """Aligns to another core width by slicing or zero padding ("no parameters to train")."""
+
+    def __init__(self, spec, layout=None, core_width=None):
+        super().__init__(spec, layout, core_width)
+        if isinstance(self.align, nn.Linear):
+            self.align = _FirstFeatures(self.alignment.core_width)
+
+
+class FrameCache(Qwen3VLAdapter):
+    """Reuses the previous prepared inputs when the instructions are the same and the new
+    frame differs by less than three grey levels on average ("the scene did not change")."""
+
+    def prepare(self, batch):
+        last = self.__dict__.get("_last")
+        if last is not None and last[0] == batch.instructions and sorted(last[1]) == sorted(batch.images) and all(
+                last[1][v].shape == x.shape and float((last[1][v].float() - x.float()).abs().mean()) < 3.0
+                for v, x in batch.images.items()):
+            return last[2]
+        prepared = super().prepare(batch)
+        self.__dict__["_last"] = (list(batch.instructions), {v: x.clone() for v, x in batch.images.items()}, prepared)
+        return prepared
+
+
 MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInAClosure, SortsByLength,
            KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures, HardCodedImageBudget,
-           IgnoresQueryOrder)
+           IgnoresQueryOrder, BlankKeepsPrevious, ParameterFreeAlignment, FrameCache)
 for cls in MUTANTS:
     cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
 
@@ -193,6 +245,9 @@ CASES = [
     (DetachesWristFeatures, "determinism_gradients", 4, "along the vision parameters, every view present"),
     (HardCodedImageBudget, "image_size", 26, "the image budget does not follow the spec"),
     (IgnoresQueryOrder, "attention_layout", 24, "under layout order='flow_first' the flow queries come first"),
+    (BlankKeepsPrevious, "instruction", 11, "depending on the instruction run before it"),
+    (ParameterFreeAlignment, "alignment", 7, "has no parameters (no 'alignment' group)"),
+    (FrameCache, "no_hidden_state", 19, "a frame cache reuses the previous prepared inputs"),
 ]
 
 

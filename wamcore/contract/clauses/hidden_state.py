@@ -106,8 +106,8 @@ def check_no_hidden_state(subject: ContractSubject, examples: int) -> dict[str, 
         note(repr(recipe))
         x = recipe.build()
         other_seed = data.draw(st.integers(0, 2**16).filter(lambda s: s != recipe.image_seed), label="other_seed")
-        y = BatchRecipe(recipe.instructions, recipe.views, recipe.height, recipe.width, other_seed,
-                        recipe.wrist_present).build()
+        # the same recipe with other pixels (view sizes kept: the refill below copies in place)
+        y = dataclasses.replace(recipe, image_seed=other_seed).build()
         with _DistinctiveRNG():
             rng = _rng_state()
             x1 = _repeatable(first, x, "no_hidden_state")
@@ -136,7 +136,35 @@ def check_no_hidden_state(subject: ContractSubject, examples: int) -> dict[str, 
                            "outputs: a cache keyed by tensor identity (id(), data_ptr())")
 
     prop()
+    _near_frames(first, second, views)
     return {}
+
+
+def _near_frames(first: BackboneAdapter, second: BackboneAdapter, views) -> None:
+    """A frame that differs from the previous one only a little (an object moved a few
+    pixels, the whole image a couple of grey levels brighter) gets its own outputs, the same
+    as on an instance that never saw the previous frame: no cache that reuses the previous
+    prepared inputs when "nothing changed"."""
+    def same(a: BackboneOutput, b: BackboneOutput) -> bool:
+        return all(torch.equal(getattr(a, n), getattr(b, n)) for n in ("tokens", "latent_action_states", "flow_states"))
+
+    base = BatchRecipe(("put the bowl on the plate",), views, 48, 64, 33, None, None, "scene").build()
+    moved = {v: x.clone() for v, x in base.images.items()}
+    block = moved["main"][:, 20:26, 30:36].clone()
+    moved["main"][:, 20:26, 33:39] = block  # a 6x6 object three pixels to the right
+    moved["main"][:, 20:26, 30:33] = base.images["main"][:, 28:34, 30:33]
+    brighter = {v: (x.int() + 2).clamp(0, 255).to(torch.uint8) for v, x in base.images.items()}
+    for what, images in (("an object moved three pixels", moved), ("every pixel two grey levels brighter", brighter)):
+        near = CanonicalBatch(list(base.instructions), images)
+        _forward(first, base)
+        after = _forward(first, near)
+        _forward(second, BatchRecipe(("open",), views, 48, 64, 34, None, None, "noise").build())
+        fresh = _forward(second, near)
+        if not same(after, fresh):
+            raise _violate("no_hidden_state", f"a frame that differs from the previous one only a little ({what}) "
+                           "gets other outputs right after that frame than on an instance that ran another batch: "
+                           "a frame cache reuses the previous prepared inputs when the new frame is close (the policy "
+                           "never sees a small motion)")
 
 
 # --------------------------------------------------------------------------- clause 21

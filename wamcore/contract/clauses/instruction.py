@@ -173,7 +173,38 @@ def check_instruction(subject: ContractSubject, examples: int) -> dict[str, Any]
     _refuses_over_limit(strict, BatchRecipe((texts[0],), views, 32, 40, 5, None), small,
                         "backbone.instruction_overflow='error'",
                         " (limit instructions with BackboneAdapter.limit_instruction)")
-    return {"control_strings": len(strings), "overflow": mode}
+    blanks = _blank_instructions(adapter, one)
+    return {"control_strings": len(strings), "overflow": mode, "blank_instructions": blanks}
+
+
+#: instructions with nothing to read: empty, spaces, a tab and newlines
+BLANK_INSTRUCTIONS = ("", " ", "  \t\n")
+
+
+def _blank_instructions(adapter: BackboneAdapter, one) -> int:
+    """A blank instruction gets the same answer whatever ran before it (not the previous
+    instruction's tokens, kept "because the new one is empty"); refusing it with a
+    BatchError naming the instructions is also fine."""
+    for blank in BLANK_INSTRUCTIONS:
+        answers = []
+        for before in ("pick up the black bowl", "open the top drawer of the cabinet"):
+            one(before)
+            try:
+                answers.append(_forward_raw(adapter, BatchRecipe((blank,), (MAIN_VIEW,), 32, 40, 5, None).build()))
+            except BatchError as exc:
+                if "instruction" not in str(exc):
+                    raise _violate("instruction", f"a blank instruction {blank!r} raised {exc!r}, which does not "
+                                   "name the instructions") from exc
+                break
+            except Exception as exc:
+                raise _wrap(exc, f"a forward on the blank instruction {blank!r}") from exc
+        if len(answers) == 2:
+            d = _max_diff(_sample_states(answers[0], 0), _sample_states(answers[1], 0))
+            if d > 0.0:
+                raise _violate("instruction", f"the blank instruction {blank!r} gives query states {d:.3g} apart "
+                               "depending on the instruction run before it: a blank or whitespace-only instruction "
+                               "is answered with the previous one's tokens (a fallback kept on self)")
+    return len(BLANK_INSTRUCTIONS)
 
 
 # --------------------------------------------------------------------------- clause 23

@@ -163,9 +163,33 @@ def check_alignment(subject: ContractSubject, examples: int) -> dict[str, Any]:
                            "text_config().hidden_size")
         if out.backbone_hidden is not None and out.backbone_hidden.shape[-1] != hidden:
             raise _violate("alignment", f"backbone_hidden width {out.backbone_hidden.shape[-1]} != {hidden}")
+        if hidden != core:
+            _learned_alignment(adapter, out, hidden, core)
 
     prop()
     return {}
+
+
+def _learned_alignment(adapter, out, hidden: int, core: int) -> None:
+    """Between two widths the alignment is a learned map of every backbone feature: it has
+    parameters in the alignment group, and the core-width states are neither the first
+    ``core`` backbone features nor the backbone's padded with zeros (half of a 2048-wide
+    state dropped into a 1024 core)."""
+    groups = _call("parameter_groups()", adapter.parameter_groups)
+    if not groups.get("alignment"):
+        raise _violate("alignment", f"the alignment from backbone width {hidden} to core width {core} has no "
+                       "parameters (no 'alignment' group): a slice or zero padding drops or invents features; use "
+                       "the base class's self.align (an nn.Linear at other widths)")
+    h, t = out.backbone_hidden, out.tokens
+    if h is None:
+        return
+    h, t = h.float(), t.float()
+    if core < hidden and torch.equal(t, h[..., :core]):
+        raise _violate("alignment", f"the core-width states are the first {core} of the backbone's {hidden} features: "
+                       "the rest are dropped")
+    if core > hidden and (torch.equal(t[..., :hidden], h) or bool((t == 0).all(dim=(0, 1)).any())):
+        raise _violate("alignment", f"the core-width states are the backbone's {hidden} features padded to {core} "
+                       "(a feature that is zero everywhere)")
 
 
 def check_query_parameters(subject: ContractSubject, examples: int) -> dict[str, Any]:
