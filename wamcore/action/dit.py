@@ -324,3 +324,43 @@ class FlowDiTExpert(nn.Module):
                     lambda x, t, k: self(x, t, context, visual, state, context_mask), noise, grid
                 )
         return x.clone()  # a normal tensor, usable outside inference mode
+
+    def sample_guided(
+        self,
+        cond: tuple[torch.Tensor, torch.Tensor],
+        uncond: tuple[torch.Tensor, torch.Tensor],
+        scale: float,
+        state: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        fast: bool = True,
+    ) -> torch.Tensor:
+        """Classifier-free guidance: every Euler step moves along v_u + scale (v_c - v_u), v_c and
+        v_u the velocities under the (context, visual) pairs ``cond`` and ``uncond``."""
+        s = self.spec
+        steps = steps or s.num_integration_steps
+        (ctx_c, vis_c), (ctx_u, vis_u) = cond, uncond
+        b = ctx_c.shape[0]
+        if noise is None:
+            noise = torch.randn((b, s.horizon, s.action_dim), generator=generator, device=ctx_c.device)
+        elif tuple(noise.shape) != (b, s.horizon, s.action_dim):
+            raise ValueError(f"noise must have shape ({b}, {s.horizon}, {s.action_dim}), got {tuple(noise.shape)}")
+        grid = flow.time_grid(steps, s.noise_at, device=ctx_c.device)
+        noise = noise.float() * s.sample_temperature if s.sample_temperature != 1.0 else noise.float()
+
+        def mix(v_c: torch.Tensor, v_u: torch.Tensor) -> torch.Tensor:
+            return v_u + scale * (v_c - v_u)
+
+        with torch.inference_mode():
+            if fast:
+                cache_c = self.prepare_condition(ctx_c, vis_c, state)
+                cache_u = self.prepare_condition(ctx_u, vis_u, state)
+                mods = self.time_modulations(grid[:-1])
+                x = flow.euler_integrate(lambda x, t, k: mix(
+                    self.velocity(x, t, cache_c, [m[k : k + 1] for m in mods]),
+                    self.velocity(x, t, cache_u, [m[k : k + 1] for m in mods])), noise, grid)
+            else:
+                x = flow.euler_integrate(lambda x, t, k: mix(self(x, t, ctx_c, vis_c, state),
+                                                             self(x, t, ctx_u, vis_u, state)), noise, grid)
+        return x.clone()

@@ -41,6 +41,10 @@ class FlowExpertSpec(StrictModel):
     #: episode's previous chunk also covered become (1 - w) new + w previous (the previous one
     #: itself blended): w = 0 is off, larger w smooths more and reacts later
     chunk_ensemble: float = Field(default=0.0, ge=0.0, lt=1.0)
+    #: inference only: language classifier-free guidance, v = v_uncond + s (v_cond - v_uncond),
+    #: v_uncond from the same observation with the instruction blanked (1: off, one pass).
+    #: Needs a policy trained with loss.instruction_dropout > 0
+    guidance_scale: float = Field(default=1.0, ge=0.0, le=20.0)
     #: visual frames the expert reads, K tokens each: [h_t, h_hat] (2), then h_t of each of the
     #: policy's expert_views (derived from the policy config)
     visual_frames: int = Field(default=2, ge=2)

@@ -31,6 +31,9 @@ def register(sub) -> None:
                          help="scale of the flow expert's starting noise (0: deterministic chunks); default: saved")
     learned.add_argument("--chunk-ensemble", type=float, metavar="W",
                          help="blend each replan with the previous chunk's overlap, weight W in [0, 1); default: saved")
+    learned.add_argument("--guidance-scale", type=float, metavar="S",
+                         help="language classifier-free guidance v_u + S (v_c - v_u) (1: off; needs a policy "
+                              "trained with loss.instruction_dropout > 0); default: saved")
     from wamcore.overrides import add_set_arg
     from wamcore.serve.openpi import add_layout_args
 
@@ -72,8 +75,10 @@ def run(args) -> int:
         spec = build_spec(args)
         shard = parse_shard(args.shard)
         if args.policy_url:
-            if args.weights != "auto" or args.sample_temperature is not None or args.chunk_ensemble is not None:
-                raise ValueError("--weights, --sample-temperature and --chunk-ensemble apply to a --policy folder; "
+            if args.weights != "auto" or any(v is not None for v in (args.sample_temperature, args.chunk_ensemble,
+                                                                      args.guidance_scale)):
+                raise ValueError("--weights, --sample-temperature, --chunk-ensemble and --guidance-scale apply to a "
+                                 "--policy folder; "
                                  "a --policy-url server samples as it was started")
             from wamcore.serve.client import RemotePolicy, client_api_key
             from wamcore.serve.openpi import layout_from_args
@@ -87,7 +92,8 @@ def run(args) -> int:
                     "server": policy.reported()}
         else:
             inference = {k: v for k, v in (("sample_temperature", args.sample_temperature),
-                                           ("chunk_ensemble", args.chunk_ensemble)) if v is not None}
+                                           ("chunk_ensemble", args.chunk_ensemble),
+                                           ("guidance_scale", args.guidance_scale)) if v is not None}
             policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision,
                                     weights=args.weights, inference=inference)
             info = {"policy": args.policy, "name": policy.metadata().get("name"),

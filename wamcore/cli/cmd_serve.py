@@ -38,6 +38,9 @@ def register(sub) -> None:
                          help="scale of the flow expert's starting noise (0: deterministic chunks); default: saved")
     learned.add_argument("--chunk-ensemble", type=float, metavar="W",
                          help="blend each replan with the previous chunk's overlap, weight W in [0, 1); default: saved")
+    learned.add_argument("--guidance-scale", type=float, metavar="S",
+                         help="language classifier-free guidance v_u + S (v_c - v_u) (1: off; needs a policy "
+                              "trained with loss.instruction_dropout > 0); default: saved")
     add_layout_args(p)
     p.set_defaults(func=run)
 
@@ -61,7 +64,8 @@ def run(args) -> int:
             raise ValueError(f"--replan-steps {args.replan_steps}: expected a positive number of actions")
         layout = layout_from_args(args)
         inference = {k: v for k, v in (("sample_temperature", args.sample_temperature),
-                                       ("chunk_ensemble", args.chunk_ensemble)) if v is not None}
+                                       ("chunk_ensemble", args.chunk_ensemble),
+                                           ("guidance_scale", args.guidance_scale)) if v is not None}
         policy = resolve_policy(args.policy, horizon=args.horizon, revision=args.revision, weights=args.weights,
                                 inference=inference)
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")

@@ -63,6 +63,10 @@ class Stage2LossSpec(StrictModel):
     #: near-constant dimension (a yaw the demonstrator never turns) the same weight as the
     #: translation; these scale each dimension's squared error, divided by their mean
     action_weights: tuple[float, ...] | None = None
+    #: the share of training samples whose instruction is blanked (the backbone reads ""), so
+    #: the same policy also learns the unconditional velocity that language classifier-free
+    #: guidance (expert.guidance_scale) subtracts; 0: never
+    instruction_dropout: float = Field(default=0.0, ge=0.0, lt=1.0)
 
     @model_validator(mode="after")
     def _weights(self) -> "Stage2LossSpec":
@@ -190,6 +194,11 @@ class PolicyConfig(StrictModel):
         if bad or len(set(self.expert_views)) != len(self.expert_views):
             raise ValueError(f"expert_views={list(self.expert_views)}: expected distinct views of {sorted(self.views)} "
                              "other than 'main' (the expert always reads main's h_t)")
+        if self.expert.guidance_scale != 1.0 and self.loss.instruction_dropout == 0:
+            raise ValueError(f"expert.guidance_scale={self.expert.guidance_scale}: language guidance subtracts the "
+                             "velocity of a blanked instruction, which this policy never learned "
+                             "(loss.instruction_dropout=0); train with loss.instruction_dropout > 0, or keep "
+                             "guidance_scale 1")
         if self.observation is not None:
             self._check_observation(self.observation)
         return self
@@ -257,13 +266,17 @@ def load_policy_config(path: str | Path) -> PolicyConfig:
     return PolicyConfig.from_dict(data, source=str(path))
 
 
-def with_supplied_weights(config: PolicyConfig, **backbone: Any) -> PolicyConfig:
+def with_supplied_weights(config: PolicyConfig, *, trust_remote_code: bool = False, **backbone: Any) -> PolicyConfig:
     """The config to build a policy whose every tensor a file supplies (a deploy export, a stage-2
     checkpoint): a pretrained backbone or vision encoder is built from its config alone
-    (``weights="supplied"``), so no weights are fetched that the file then overwrites.
-    ``backbone``: further backbone fields (the hub loader forces ``trust_remote_code=False``)."""
+    (``weights="supplied"``), so no weights are fetched that the file then overwrites. The
+    backbone is built with ``trust_remote_code`` off whatever the saved config says (a folder may
+    be a downloaded copy or a hub cache snapshot: loading never runs fetched code), on only when
+    the caller passes ``trust_remote_code=True`` (the commands' ``--trust-remote-code``).
+    ``backbone``: further backbone fields."""
     b, v = config.backbone, config.vision
-    b_update = {**({"weights": "supplied"} if b.model is not None and b.weights == "pretrained" else {}), **backbone}
+    b_update = {**({"weights": "supplied"} if b.model is not None and b.weights == "pretrained" else {}),
+                "trust_remote_code": bool(trust_remote_code), **backbone}
     v_update = {"weights": "supplied"} if v.model is not None and v.weights == "pretrained" else {}
     data = config.model_dump(mode="json")
     data["backbone"].update(b_update)

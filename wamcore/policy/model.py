@@ -61,6 +61,13 @@ class ChunkTrace:
     actions: torch.Tensor
 
 
+def blank_instructions(obs: CanonicalBatch, mask: torch.Tensor | None = None) -> CanonicalBatch:
+    """``obs`` with the instructions blanked ("") where ``mask`` is true (everywhere by default):
+    the condition classifier-free guidance drops (loss.instruction_dropout, expert.guidance_scale)."""
+    keep = [False] * len(obs.instructions) if mask is None else [not bool(m) for m in mask.tolist()]
+    return CanonicalBatch([t if k else "" for t, k in zip(obs.instructions, keep)], obs.images, obs.view_mask)
+
+
 class WorldActionPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, adapter: BackboneAdapter | None = None):
         super().__init__()
@@ -149,7 +156,19 @@ class WorldActionPolicy(nn.Module):
               generator: torch.Generator | None = None, fast: bool = True) -> ChunkTrace:
         out = self.backbone_pass(obs)
         z_hat, h_t, h_hat = self.subgoal(out, obs.images[MAIN_VIEW])
-        actions = self.integrate(out, h_t, h_hat, state, noise, generator, fast, self.extra_visual(obs))
+        extra = self.extra_visual(obs)
+        scale = self.expert.spec.guidance_scale
+        if scale == 1.0:
+            actions = self.integrate(out, h_t, h_hat, state, noise, generator, fast, extra)
+        else:
+            # the unconditional branch is the whole policy with the instruction blanked: its own
+            # query states, z_hat and subgoal, the same images and state
+            out_u = self.backbone_pass(blank_instructions(obs))
+            _, _, h_hat_u = self.subgoal(out_u, obs.images[MAIN_VIEW])
+            actions = self.expert.sample_guided(
+                (out.flow_states.float(), self.expert_visual(h_t, h_hat, extra)),
+                (out_u.flow_states.float(), self.expert_visual(h_t, h_hat_u, extra)),
+                scale, self._state(state), noise=noise, generator=generator, fast=fast)
         return ChunkTrace(out, z_hat, h_t, h_hat, actions)
 
     @torch.no_grad()

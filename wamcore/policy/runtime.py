@@ -11,7 +11,6 @@ import copy
 import hashlib
 import logging
 from collections import OrderedDict
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,11 +18,10 @@ import torch
 
 from wamcore.adapter import CanonicalBatch
 from wamcore.data.normalize import Normalizer
-from wamcore.errors import WamcoreError
+from wamcore.errors import CheckpointError, WamcoreError
 from wamcore.policy.config import ObservationSpec, PolicyConfig
 from wamcore.policy.model import WorldActionPolicy
 from wamcore.protocol import ObservationBatch
-from wamcore.train.checkpoint import CheckpointError, load_into, open_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -177,7 +175,7 @@ class LearnedPolicy:
 
 
 #: expert fields that change only how chunks are sampled, not what was trained
-INFERENCE_FIELDS = ("sample_temperature", "chunk_ensemble", "num_integration_steps")
+INFERENCE_FIELDS = ("sample_temperature", "chunk_ensemble", "num_integration_steps", "guidance_scale")
 
 
 def with_inference(config: PolicyConfig, inference: dict[str, float]) -> PolicyConfig:
@@ -188,54 +186,23 @@ def with_inference(config: PolicyConfig, inference: dict[str, float]) -> PolicyC
     if bad:
         raise ValueError(f"inference fields {bad}: only {list(INFERENCE_FIELDS)} change at inference")
     expert = FlowExpertSpec.model_validate({**config.expert.model_dump(), **inference})
-    return config.model_copy(update={"expert": expert})
+    # validated as a whole: a guidance scale needs a policy trained with instruction dropout
+    return PolicyConfig.model_validate({**config.model_dump(mode="json"), "expert": expert.model_dump(mode="json")})
 
 
-def load_training_policy(path: str | Path, device: str | torch.device = "cpu",
-                         prepare=None, weights: str = "auto") -> tuple[WorldActionPolicy, Normalizer]:
-    """The full (training) policy from a stage-2 checkpoint folder, loaded strictly; built
-    without pretrained weights (the checkpoint supplies every tensor), then ``prepare(config)``.
-    ``weights``: ``auto`` (the moving average where the run kept one), ``raw`` or ``ema``."""
-    from wamcore.policy.config import with_supplied_weights
-
-    ckpt = open_checkpoint(path, kind="stage2")
-    config = with_supplied_weights(PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json")))
-    policy = WorldActionPolicy(prepare(config) if prepare else config)
-    load_into(policy, ckpt.weights(weights), ckpt.weights_file(weights))
-    norm = ckpt.normalization()
-    if norm is None:
-        raise CheckpointError(f"{ckpt.path / 'normalization.json'}: missing")
-    normalizer = Normalizer.from_json(norm, source=str(ckpt.path / "normalization.json"))
-    policy.normalizer = normalizer
-    return policy.to(device).eval(), normalizer
+#: moved to wamcore.export.loader (they read training checkpoints and deploy exports, layers above
+#: this one); the old names still import, with a warning
+_MOVED = ("load_policy", "load_training_policy")
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int = 0, fast: bool = True,
-                prepare=None, weights: str = "auto", inference: dict[str, float] | None = None) -> LearnedPolicy:
-    """A policy for evaluation from a stage-2 checkpoint or a deploy export folder (``prepare``:
-    a config hook, see :func:`wamcore.export.loader.load_export`). ``weights`` (checkpoints
-    only; an export holds the weights it was made from): ``auto`` takes the moving average
-    where the run kept one (``train.ema``), ``raw`` the trained weights, ``ema`` the average
-    or an error. ``inference``: inference-only fields of the expert to use instead of the saved
-    ones (INFERENCE_FIELDS: ``sample_temperature``, ``chunk_ensemble``, ``num_integration_steps``)."""
-    path = Path(path)
-    if torch.device(device).type == "cpu":
-        from wamcore.train.allocator import keep_freed_memory
+def __getattr__(name: str):
+    if name in _MOVED:
+        import warnings
 
-        keep_freed_memory()  # speed only (see wamcore.train.allocator)
-    if (path / "manifest.json").is_file():
-        from wamcore.export.loader import load_export
+        from wamcore.deprecation import WamcoreDeprecationWarning
+        from wamcore.export import loader
 
-        policy, normalizer = load_export(path, device=device, prepare=prepare)
-        kind, used = "deploy export", "export"
-    else:
-        policy, normalizer = load_training_policy(path, device=device, prepare=prepare, weights=weights)
-        used = open_checkpoint(path).resolve_weights(weights)
-        kind = f"stage-2 checkpoint ({used} weights)"
-    if inference:
-        # the config (chunk_ensemble, read here) and the expert's own spec (its sampler reads it)
-        policy.config = with_inference(policy.config, inference)
-        policy.expert.spec = policy.config.expert
-    logger.info("loaded the %s %s (backbone %s) on %s", kind, path, policy.config.backbone.adapter, device)
-    return LearnedPolicy(policy, normalizer, device=device, seed=seed, fast=fast, source=str(path),
-                         weights=used)
+        warnings.warn(f"wamcore.policy.runtime.{name} is deprecated, it is now wamcore.export.loader.{name}",
+                      WamcoreDeprecationWarning, stacklevel=2)
+        return getattr(loader, name)
+    raise AttributeError(f"module 'wamcore.policy.runtime' has no attribute {name!r}")

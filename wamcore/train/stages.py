@@ -14,7 +14,7 @@ from wamcore.data.lerobot import DatasetError, LeRobotDataset, camera_hw
 from wamcore.data.normalize import Normalizer, check_stats_match, compute_stats
 from wamcore.data.windows import ChunkWindowDataset, DecodedFrames, FramePairDataset, WindowConfig
 from wamcore.policy.config import ConfigError, ObservationSpec, PolicyConfig
-from wamcore.policy.model import Stage2Batch, WorldActionPolicy
+from wamcore.policy.model import Stage2Batch, WorldActionPolicy, blank_instructions
 from wamcore.specs import SpecError
 from wamcore.train.checkpoint import CheckpointError, load_into, open_checkpoint
 from wamcore.train.config import DataSpec, RunConfig, TrainSpec
@@ -177,7 +177,9 @@ class Stage1Runner:
             return None
         train_ds, val_ds = self._datasets
         report = stage1_health(model, train_ds, val_ds, step, spec.health)
-        reasons = collapse_reasons(report, spec.health.min_active_dims, spec.health.max_true_over_shuffled)
+        h = spec.health
+        reasons = collapse_reasons(report, h.min_active_dims, h.max_true_over_shuffled,
+                                   h.max_true_over_shuffled_same_episode, h.min_probe_r2)
         report["collapsed"] = bool(reasons)
         report["allow_collapsed_latent"] = spec.health.allow_collapsed_latent
         error = None
@@ -292,7 +294,9 @@ def stage1_health(model: "Stage1Model", train_ds, val_ds, step: int, health) -> 
     tr = _stage1_pass(model, train_ds, _even(len(train_ds), health.probe_pairs))
     world = model.world
     decode = lambda h, z: world.decoder(h.to(dev), z.to(dev)).float().cpu()  # noqa: E731
-    partner = shuffled_partner(val["ep"], val["fr"], min_gap=4 * int(val_ds[0]["delta"]))
+    gap = 4 * int(val_ds[0]["delta"])
+    partner = shuffled_partner(val["ep"], val["fr"], min_gap=gap)
+    same = shuffled_partner(val["ep"], val["fr"], min_gap=gap, same_episode=True)
     probe = probe_r2(tr["mu"], tr["actions"], val["mu"], val["actions"])
     state = None
     if world.state_head is not None:
@@ -303,7 +307,8 @@ def stage1_health(model: "Stage1Model", train_ds, val_ds, step: int, health) -> 
         state = {"mse": err, "zero_change_mse": zero, "ratio": err / zero if zero > 0 else float("nan"),
                  "units": "Delta s / its training-pair std per dimension"}
     return stage1_report(mu=val["mu"], logvar=val["logvar"], h_t=val["h_t"], h_future=val["h_f"], decode=decode,
-                         partner=partner, probe=probe, state=state, step=step, episodes=val["ep"])
+                         partner=partner, probe=probe, state=state, step=step, episodes=val["ep"],
+                         partner_same_episode=same, frames=val["fr"])
 
 
 class _WithDelta(torch.utils.data.Dataset):
@@ -488,6 +493,9 @@ class Stage2Runner:
         t = times.view(noise.global_batch, n)[noise.rank * b : (noise.rank + 1) * b].reshape(-1).to(dev)
         if aug is not None and aug.enabled:  # drawn after the flow noise: runs without it are unchanged
             s2 = augment_batch(s2, aug, noise.uniform(2), noise.uniform(2))
+        drop = model.config.loss.instruction_dropout
+        if drop > 0:  # drawn last, so runs without it are unchanged
+            s2.obs = blank_instructions(s2.obs, noise.uniform(1)[:, 0] < drop)
         # divide by the global number of valid futures (per rank), so DDP's mean is the global batch's
         count = s2.future_valid.sum().to(torch.float64)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
@@ -544,14 +552,18 @@ def stage2_health(policy: WorldActionPolicy, val_ds, step: int, health, batch_si
                          partner=partner, step=step, episodes=eps)
 
 
-def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_episodes: int | None = None) -> dict:
+def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_episodes: int | None = None,
+                      weights: str = "auto") -> dict:
     """The health report of a saved stage-1 or stage-2 checkpoint, on the held-out episodes of
     ``dataset`` (default: the one it was trained on) split as ``val_episodes`` (default: as in
-    training). Builds the stage's runner from the checkpoint's own config."""
+    training). Builds the stage's runner from the checkpoint's own config. ``weights``: ``auto``
+    (default: the moving average where the run kept one, as evaluation, export and serving load
+    it), ``raw`` or ``ema``; the report's ``weights`` says which."""
     from wamcore.train.config import RunConfig
 
     ckpt = open_checkpoint(path)
     kind = ckpt.kind
+    which = ckpt.resolve_weights(weights)  # a bad name or a missing average fails before any work
     data = dict(ckpt.meta["data"])
     if dataset is not None:
         data["dataset"] = str(dataset)
@@ -567,7 +579,9 @@ def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_e
     runner = Stage1Runner() if kind == "stage1" else Stage2Runner()
     spec = run.stage(kind)
     model = runner.build(run, spec)
-    load_into(model, ckpt.weights(), ckpt.path / "model.safetensors")
+    load_into(model, ckpt.weights(which), ckpt.weights_file(which))
     model.eval()
     report, line, _ = runner.health(model, ckpt.step, spec)
-    return {"kind": kind, "checkpoint": str(ckpt.path), "line": line, **report}
+    if which == "ema":
+        line += " (ema weights)"
+    return {"kind": kind, "checkpoint": str(ckpt.path), "line": line, **report, "weights": which}
