@@ -326,4 +326,19 @@ def test_the_report_shows_the_split_and_the_runs_test_ledger(tmp_path):
     assert "split <b>test</b>" in page and "test ledger" not in page  # no ledger yet: nothing claimed
     open_test_evaluation(run, "subgoal", 4000)
     page = build_report(folder, tmp_path / "rep2").read_text()
-    assert "test ledger of this run: 1 test evaluation(s), limit 1" in page
+    assert "test ledger of this run: 1 test evaluation(s), limit 1 (../../../../test_ledger.json)" in page
+
+
+def test_success_vs_steps_draws_each_validation_set_and_its_replay(tmp_path):
+    from wamcore.learn.recipe import plot_success_vs_steps
+
+    spec = val_spec(ROAM, ROAM.val[0])
+    _folder(tmp_path / "eval/val/val_train/subgoal/step-00002000", spec, {"libero_object": [0, 1]}, {"name": "p"})
+    _folder(tmp_path / "eval/val/val_train/subgoal/step-00004000", spec, {"libero_object": [1, 1]}, {"name": "p"})
+    _folder(tmp_path / "eval/val/val_heldout/subgoal/step-00004000", spec, {"libero_object": [0, 0, 1]}, {"name": "p"})
+    _folder(tmp_path / "eval/val/val_train/replay_nearest_clean", spec, {"libero_object": [1, 0, 0, 0]}, {"name": "r"})
+    got = json.loads(Path(plot_success_vs_steps(tmp_path)["json"]).read_text())
+    assert [(p["step"], p["successes"]) for p in got["points"]["val_train/subgoal/libero_object"]] == [(2000, 1),
+                                                                                                      (4000, 2)]
+    assert got["points"]["val_heldout/subgoal/libero_object"][0]["episodes"] == 3
+    assert got["baselines"] == {"val_train/replay_nearest_clean/libero_object": 0.25}

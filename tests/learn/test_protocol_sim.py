@@ -58,3 +58,40 @@ def test_the_sampler_refuses_a_held_out_layout_it_cannot_redraw(slots):
     wide = spec.placements.model_copy(update={"slot_radius": 2.0})
     with pytest.raises(Exception, match=r"placements.exclude\[0\].*refusing to record a held-out layout"):
         describe(_small(spec.model_copy(update={"placements": wide}), 1), "libero_object", 0)
+
+
+class _Still:
+    """Zero actions, gripper open: a recording's placements without a policy worth the name."""
+
+    def metadata(self):
+        return {"action_dim": 7, "horizon": 8, "name": "still"}
+
+    def reset(self, ids):
+        pass
+
+    def predict(self, obs):
+        import numpy as np
+
+        out = np.zeros((obs.batch_size, 8, 7), np.float32)
+        out[..., 6] = -1
+        return out
+
+
+def test_the_check_finds_a_recorded_held_out_layout_and_clears_fresh_val_layouts(tmp_path):
+    from wamcore.eval.protocol import SlotMap, check_splits
+    from wamcore.eval.record import RecordOptions, record_dataset
+
+    # a recording made against the protocol: its one demonstration has the soup at the butter's slot
+    rec = record_spec(ROAM)
+    bad = rec.placements.model_copy(update={"exclude": (), "require": ({SOUP: "butter_1"},), "shuffle_fraction": 1.0})
+    spec = rec.model_copy(update={"trials_per_task": 1, "render_size": 32, "policy_image_size": 32, "placements": bad,
+                                  "suites": (rec.suites[0].model_copy(update={"max_steps": 2}),)})
+    record_dataset(_Still(), spec, tmp_path / "ds", options=RecordOptions(keep_failures=True), progress=False)
+    swap = SlotMap(name="swap", slots={SOUP: "butter_1"}, measured_by="test")
+    val = _small(val_spec(ROAM, ROAM.val[1]), 2)
+    got = check_splits(tmp_path / "ds", [swap], {"val_heldout": val}, ROAM.slot_radius, test_suites=("libero_object",))
+    assert got["recorded_held_out"] == [{"key": "libero_object/0/0", "held_out": "swap"}]
+    assert not got["ok"] and got["problems"] == ["held_out 'swap': recorded in libero_object/0/0"]
+    v = got["val"]["val_heldout"]  # fresh layouts, the soup at the salad dressing's slot: nothing to report
+    assert v["layouts"] == 2 and v["coincide_with_test"] == [] and v["coincide_with_recording"] == []
+    assert v["without_required_map"] == [] and v["min_distance_to_recording_m"] > 0.05

@@ -97,9 +97,10 @@ def check_splits(dataset_root, held_out: Sequence[SlotMap], val_specs: dict[str,
 
     rec = recorded_placements(LeRobotDataset(dataset_root))
     tasks = sorted({r["task"] for r in rec})
-    slot_xy = {t: describe(official_spec("libero_object", t), "libero_object", t, mujoco_gl)["poses"][0]
-               for t in tasks}
     tests = {(s, t): describe(official_spec(s, t), s, t, mujoco_gl)["poses"] for s in test_suites for t in tasks}
+    # the slots are libero_object's state 0 (a test suite's first state, or sampled for it alone)
+    slot_xy = {t: tests[("libero_object", t)][0] if ("libero_object", t) in tests else
+               describe(official_spec("libero_object", t), "libero_object", t, mujoco_gl)["poses"][0] for t in tasks}
     val = {}
     for name, spec in val_specs.items():
         rows = [{"key": f"{name}/{t}/{i}", "task": t, "placement": p} for t in tasks
@@ -230,8 +231,9 @@ def ledger_line(folder: str | Path) -> str | None:
     for cand in [folder, *folder.parents][:8]:
         if (cand / LEDGER_FILE).is_file():
             got = ledger_summary(cand)
+            where = os.path.relpath(cand / LEDGER_FILE, folder)  # relative: a committed report names no machine path
             return (f"test ledger of this run: {got['test_evaluations']} test evaluation(s), limit {got['limit']} "
-                    f"({cand / LEDGER_FILE})")
+                    f"({where})")
     return None
 
 
