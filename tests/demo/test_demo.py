@@ -49,6 +49,19 @@ def test_report_holds_every_artefact(demo):
     assert f"stage 2 for {config['stage2']['steps']} steps" in expect and "cannot show: a policy that works" in expect
     assert str(report / "README.md") in printed
     assert "stage-1 health @ step" in expect and "stage-2 health @ step" in expect
+    assert facts["backbone_family"]["backbone_class"] == "Qwen3_5Model"
+    assert "Backbone: `qwen35` (Qwen3_5Model, hidden size 1024, from wamcore-qwen35" in expect
+
+
+@pytest.mark.parametrize("name,cls", [("qwen3vl", "Qwen3VLModel"), ("minicpmv", "MiniCPMV4_6Model"),
+                                      ("qwen35", "Qwen3_5Model")])
+def test_the_report_names_each_family(name, cls):
+    from wamcore.demo.run import SIZES, backbone_family, expectations
+
+    fam = backbone_family(name)
+    assert fam["backbone_class"] == cls and fam["distribution"] == f"wamcore-{name}"
+    text = expectations(SIZES["ci"], {"flow": 0.5}, {"successes": 0, "episodes": 2}, family=fam)
+    assert f"Backbone: `{name}` ({cls}, hidden size {fam['hidden_size']}, from wamcore-{name}" in text
 
 
 def test_exported_policy_passes_verify(demo):

@@ -87,8 +87,20 @@ LEARN_SECTION = ("Train a policy on a CPU: 47/50 on libero_object and 49/50 on s
                  "37/50 and 0/50")
 
 
+def backbone_family(name: str) -> dict:
+    """Which backbone a run used, as ``wamcore adapters`` lists it (name, distribution, class, width)."""
+    from wamcore.plugins import list_adapters
+
+    info = next((a for a in list_adapters() if a.name == name), None)
+    if info is None:
+        return {"adapter": name}
+    d = info.describe()
+    return {"adapter": name, "distribution": info.distribution, "version": info.version,
+            "backbone_class": d.get("backbone_class"), "hidden_size": d.get("hidden_size"), "views": d.get("views")}
+
+
 def expectations(size: DemoSize, stage2_final: dict, pooled: dict, health1: dict | None = None,
-                 health2: dict | None = None) -> str:
+                 health2: dict | None = None, family: dict | None = None) -> str:
     """The report's first page: what this short run shows and what it cannot, with its own numbers."""
     from wamcore.world.health import stage1_line, stage2_line
 
@@ -103,9 +115,13 @@ def expectations(size: DemoSize, stage2_final: dict, pooled: dict, health1: dict
     flow = stage2_final.get("flow")
     flow_text = "n/a" if flow is None else f"{flow:.3f}"
     succ, n = pooled["successes"], pooled["episodes"]
+    fam = family or {}
+    backbone = (f"Backbone: `{fam['adapter']}` ({fam.get('backbone_class') or 'unknown class'}, hidden size "
+                f"{fam.get('hidden_size')}, from {fam.get('distribution')} {fam.get('version')}), tiny preset.\n\n"
+                if fam else "")
     return f"""# What this demo shows, and what it cannot
 
-This run recorded {len(size.record_tasks) * size.record_trials} scripted demonstrations, trained stage 1 for
+{backbone}This run recorded {len(size.record_tasks) * size.record_trials} scripted demonstrations, trained stage 1 for
 {size.stage1_steps} steps and stage 2 for {size.stage2_steps} steps at the tiny preset with random initial weights,
 exported and verified the deploy checkpoint, and evaluated it closed loop on {n} episodes of at most
 {size.eval_max_steps} control steps. Closed-loop success: {succ} / {n}. Final stage-2 flow loss: {flow_text}.
@@ -190,7 +206,7 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
     from wamcore.export.export import export_checkpoint
     from wamcore.export.verify import verify_export
     from wamcore.plugins import get_adapter_class
-    from wamcore.policy.runtime import load_policy
+    from wamcore.export.loader import load_policy
     from wamcore.train.loop import train
     from wamcore.train.stages import Stage1Runner, Stage2Runner
 
@@ -273,13 +289,14 @@ def run_demo(backbone: str = "qwen35", out: str | Path = "runs/demo",
         shutil.copyfile(out / stage / "metrics.jsonl", report / f"{stage}_metrics.jsonl")
     shutil.copyfile(out / "config" / "run.json", report / "config.json")
     timings["total"] = round(time.perf_counter() - t_start, 1)
-    facts = {"backbone": backbone, "size": size, "episodes_recorded": ds.num_episodes, "timings_s": timings,
+    family = backbone_family(backbone)
+    facts = {"backbone": backbone, "backbone_family": family, "size": size, "episodes_recorded": ds.num_episodes, "timings_s": timings,
              "stage1_final": s1.last_metrics, "stage2_final": s2.last_metrics, "stage1_health": health1, "stage2_health": health2,
              "subgoal_picture": pca, "eval": summary.get("pooled", summary), "verify_ok": verdict.ok,
              "versions": library_versions()}
     atomic_write_json(report / "demo.json", facts)
     atomic_write_text(report / "README.md", expectations(cfg, s2.last_metrics, summary.get("pooled", summary),
-                                                         health1, health2))
+                                                         health1, health2, family))
     artefacts = {
         "what to expect": report / "README.md",
         "config": report / "config.json",
