@@ -224,9 +224,23 @@ class FrameCache(Qwen3VLAdapter):
         return prepared
 
 
+class ViewsBySet(Qwen3VLAdapter):
+    """Orders the views of a sample by a set of their names ("order does not matter")."""
+
+    def prepare(self, batch):
+        order = tuple(set(self.supported_views))
+        saved = self.supported_views
+        self.supported_views = order
+        try:
+            return super().prepare(batch)
+        finally:
+            self.supported_views = saved
+
+
 MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInAClosure, SortsByLength,
            KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures, HardCodedImageBudget,
-           IgnoresQueryOrder, BlankKeepsPrevious, ParameterFreeAlignment, FrameCache)
+           IgnoresQueryOrder, BlankKeepsPrevious, ParameterFreeAlignment, FrameCache,
+           ViewsBySet)
 for cls in MUTANTS:
     cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
 
@@ -248,6 +262,7 @@ CASES = [
     (BlankKeepsPrevious, "instruction", 11, "depending on the instruction run before it"),
     (ParameterFreeAlignment, "alignment", 7, "has no parameters (no 'alignment' group)"),
     (FrameCache, "no_hidden_state", 19, "a frame cache reuses the previous prepared inputs"),
+    (ViewsBySet, "processes", 27, "prepares the same batch differently"),
 ]
 
 

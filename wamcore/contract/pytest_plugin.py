@@ -18,6 +18,7 @@ EXTRA_HINT = "pip install 'wamcore[contract]'"
 
 _measurements: dict[str, dict[str, dict]] = {}
 _subjects: dict[str, object] = {}
+_subjects_started: list[str] = []
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -89,12 +90,19 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
 
 
 @pytest.fixture(scope="session")
-def contract_subject(contract_adapter_name: str):
+def contract_subject(contract_adapter_name: str, request: pytest.FixtureRequest):
     from wamcore.contract.clauses import ContractSubject
     from wamcore.plugins import get_adapter_class
 
     if contract_adapter_name not in _subjects:
-        _subjects[contract_adapter_name] = ContractSubject(get_adapter_class(contract_adapter_name))
+        cls = get_adapter_class(contract_adapter_name)
+        _subjects[contract_adapter_name] = ContractSubject(cls)
+        wanted = any("-processes]" in item.nodeid for item in request.session.items)
+        if wanted and not _subjects_started:  # clause 27's second process runs beside the other clauses
+            from wamcore.contract.clauses.processes import prefetch
+
+            _subjects_started.append(contract_adapter_name)
+            prefetch(cls)
     return _subjects[contract_adapter_name]
 
 

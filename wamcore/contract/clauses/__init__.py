@@ -18,6 +18,7 @@ module                    clauses
 ``reference``             17 reference_inputs, 20 model_inputs
 ``hidden_state``          19 no_hidden_state, 21 resources
 ``concurrency``           25 concurrency
+``processes``             27 processes
 ========================  ===========================================================
 """
 
@@ -39,6 +40,7 @@ from wamcore.contract.clauses._base import (
     torch_defaults,
 )
 from wamcore.contract.clauses.concurrency import check_concurrency
+from wamcore.contract.clauses.processes import check_processes
 from wamcore.contract.clauses.batch import check_bad_input, check_batch_independence, check_caller_batch
 from wamcore.contract.clauses.dtype import check_dtype, check_truncation
 from wamcore.contract.clauses.gradients import check_determinism_and_gradients, check_freeze_groups, check_training_smoke
@@ -90,6 +92,8 @@ CLAUSES.update({
         Clause(25, "concurrency", "two forwards at once on one adapter each get their own result",
                check_concurrency),
         Clause(26, "image_size", "backbone.image_size sets the image budget", check_image_size),
+        Clause(27, "processes", "a second process with another string-hash seed prepares the same inputs",
+               check_processes),
     ]
 })
 
@@ -100,7 +104,8 @@ DEFAULT_EXAMPLES = {"shapes": 8, "query_influence": 4, "batch_independence": 6, 
                     "truncation": 1, "pretrained": 1, "reference_inputs": 4, "freeze_groups": 1,
                     "no_hidden_state": 2, "model_inputs": 3,
                     "resources": 3, "container_order": 3, "tokenizer_unchanged": 1, "attention_layout": 2,
-                    "concurrency": 2, "image_size": 3}
+                    "concurrency": 2, "image_size": 3,
+                    "processes": 1}
 
 
 def _find_violation(exc: BaseException, depth: int = 0) -> ContractViolation | None:
