@@ -4,11 +4,19 @@ missed, each caught with its clause named, and the base class's alignment seeded
 Each mutant is a shipped adapter with one defect an author could plausibly make.
 """
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
 
-from wamcore.adapter import ALIGN_SEED_OFFSET, BackboneAdapter, BackboneOutput, PreparedInputs, images_for_sample
+from wamcore.adapter import (
+    ALIGN_SEED_OFFSET,
+    BackboneAdapter,
+    BackboneOutput,
+    CanonicalBatch,
+    PreparedInputs,
+    images_for_sample,
+)
 from wamcore.contract import ContractSubject, ContractViolation, run_clause
 from wamcore_qwen3vl.adapter import Qwen3VLAdapter
 
@@ -237,10 +245,50 @@ class ViewsBySet(Qwen3VLAdapter):
             self.supported_views = saved
 
 
+# --------------------------------------------------------------------------- a reference the adapter cannot bend
+
+
+def _square(batch, size=32):
+    from PIL import Image
+
+    return CanonicalBatch(batch.instructions, {
+        v: torch.stack([torch.from_numpy(np.asarray(Image.fromarray(img.numpy()).resize((size, size))).copy())
+                        for img in x]) for v, x in batch.images.items()}, batch.view_mask)
+
+
+class SquareBeforeTiling(Qwen3VLAdapter):
+    """A helper shared by prepare() and reference_prompt() resizes every view to a square
+    first, so the adapter and its reference agree on the wrong grid."""
+
+    def prepare(self, batch):
+        return super().prepare(_square(batch))
+
+    def reference_prompt(self, batch):
+        return super().reference_prompt(_square(batch))
+
+
+_STOP_WORDS = {"the", "a", "an", "and", "then", "it", "on", "in"}
+
+
+def _without_stop_words(batch):
+    texts = [" ".join(w for w in t.split(" ") if w.lower() not in _STOP_WORDS) for t in batch.instructions]
+    return CanonicalBatch(texts, batch.images, batch.view_mask)
+
+
+class DropsStopWords(Qwen3VLAdapter):
+    """Drops stop words from every instruction in a helper shared with reference_prompt()."""
+
+    def prepare(self, batch):
+        return super().prepare(_without_stop_words(batch))
+
+    def reference_prompt(self, batch):
+        return super().reference_prompt(_without_stop_words(batch))
+
+
 MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInAClosure, SortsByLength,
            KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures, HardCodedImageBudget,
            IgnoresQueryOrder, BlankKeepsPrevious, ParameterFreeAlignment, FrameCache,
-           ViewsBySet)
+           ViewsBySet, SquareBeforeTiling, DropsStopWords)
 for cls in MUTANTS:
     cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
 
@@ -263,6 +311,9 @@ CASES = [
     (ParameterFreeAlignment, "alignment", 7, "has no parameters (no 'alignment' group)"),
     (FrameCache, "no_hidden_state", 19, "a frame cache reuses the previous prepared inputs"),
     (ViewsBySet, "processes", 27, "prepares the same batch differently"),
+    (SquareBeforeTiling, "reference_inputs", 17, "is not the batch's image"),
+    (DropsStopWords, "reference_inputs", 17, "does not contain its instruction"),
+    (DropsStopWords, "model_inputs", 20, "does not contain its instruction"),
 ]
 
 

@@ -159,6 +159,7 @@ def run_processor(rig: ReferenceRig, key: str, batch: CanonicalBatch) -> dict[st
     from transformers.utils import logging as hf_logging
 
     prompt = _call("reference_prompt()", rig.adapter.reference_prompt, batch)
+    _check_prompt_is_the_batch(key, rig.adapter, batch, prompt)
     verbosity = hf_logging.get_verbosity()
     hf_logging.set_verbosity_error()
     try:
@@ -170,6 +171,58 @@ def run_processor(rig: ReferenceRig, key: str, batch: CanonicalBatch) -> dict[st
     finally:
         hf_logging.set_verbosity(verbosity)
     return {k: v for k, v in out.items() if isinstance(v, torch.Tensor)}
+
+
+def _flat_images(images: Any) -> list[Any]:
+    out: list[Any] = []
+    for x in images:
+        if isinstance(x, (list, tuple)):
+            out += _flat_images(x)
+        else:
+            out.append(x)
+    return out
+
+
+def _check_prompt_is_the_batch(key: str, adapter: BackboneAdapter, batch: CanonicalBatch,
+                               prompt: ReferencePrompt) -> None:
+    """The reference is the canonical batch itself, not the adapter's reading of it: its
+    images are the batch's views bitwise (present views, in ``supported_views`` order, at
+    their own sizes), each text holds its instruction verbatim, and ends with the query
+    placeholders in the layout's order. A change made in a helper that ``prepare`` and
+    ``reference_prompt`` share (views resized to a square before tiling, stop words dropped)
+    would otherwise agree with itself."""
+    import numpy as np
+
+    from wamcore.adapter import images_for_sample
+
+    want = [(i, v, img) for i in range(batch.batch_size) for v, img in images_for_sample(batch, i,
+                                                                                       adapter.supported_views)]
+    got = _flat_images(prompt.images)
+    if len(got) != len(want):
+        raise _violate(key, f"reference_prompt() passes {len(got)} image(s) for a batch with {len(want)} present "
+                       f"view(s): the reference must be the batch's own views ({DOC})")
+    for (i, v, img), g in zip(want, got):
+        arr = np.asarray(g)
+        ref = img.detach().cpu().numpy()
+        if arr.shape != ref.shape or arr.dtype != ref.dtype or not np.array_equal(arr, ref):
+            raise _violate(key, f"reference_prompt()'s image for sample {i}, view {v!r} is not the batch's image "
+                           f"(shape {arr.shape} {arr.dtype}, the batch's {ref.shape} {ref.dtype}"
+                           f"{'' if arr.shape != ref.shape else ', other pixels'}): the reference must get the "
+                           "canonical views untouched, so a resize, crop or colour change made before both prepare() "
+                           f"and reference_prompt() is seen ({DOC})")
+    if len(prompt.text) != batch.batch_size:
+        raise _violate(key, f"reference_prompt() gives {len(prompt.text)} texts for a batch of {batch.batch_size}")
+    la, fl = adapter.latent_action_token, adapter.flow_token
+    n_la, n_fl = adapter.layout.num_latent_action, adapter.layout.num_flow
+    queries = la * n_la + fl * n_fl if adapter.layout.order == "latent_action_first" else fl * n_fl + la * n_la
+    for i, (text, instruction) in enumerate(zip(prompt.text, batch.instructions)):
+        if instruction not in text:
+            raise _violate(key, f"reference_prompt()'s text for sample {i} does not contain its instruction "
+                           f"{instruction!r} verbatim: the reference must read the caller's instruction, so text "
+                           f"dropped or rewritten before both prepare() and reference_prompt() is seen ({DOC})")
+        if not text.endswith(queries):
+            raise _violate(key, f"reference_prompt()'s text for sample {i} does not end with the query placeholders "
+                           f"in the layout's order ({n_la} x {la}, {n_fl} x {fl}, {adapter.layout.order})")
 
 
 def _within_limit(adapter: BackboneAdapter, text: str) -> str:
