@@ -111,7 +111,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.frames = [0, *args.frames]  # scenes are compared with the recorded frame-0 means
 
     from wamcore.data.lerobot.reader import LeRobotDataset
-    from wamcore.policy.runtime import load_policy
+    from wamcore.export.loader import load_policy
     from wamcore.protocol import ObservationBatch
 
     slots = json.loads(Path(args.slots).read_text())

@@ -57,7 +57,7 @@ class Reference:
         self.learned = ":" not in policy_ref
         self.replan_steps, self.check = replan_steps, check
         if self.learned:
-            from wamcore.policy import load_policy
+            from wamcore.export.loader import load_policy
 
             self.policy = load_policy(policy_ref)
 

@@ -293,8 +293,6 @@ class BackboneAdapter(nn.Module):
         ``folder`` (the default reads the processor class of the folder's ``model_type``
         from transformers and its tokenizer and image processor from the folder's files).
         Override to pass constructor arguments; never build it from class defaults."""
-        from wamcore.backbone.hf import load_reference_processor
-
         return load_reference_processor(folder)
 
     # ------------------------------------------------------------------ shared mechanics
@@ -410,6 +408,46 @@ class BackboneAdapter(nn.Module):
     @classmethod
     def tiny_spec(cls, hidden_size: int | None = None, **overrides: Any) -> BackboneSpec:
         return BackboneSpec(adapter=cls.name, preset="tiny", preset_hidden_size=hidden_size, **overrides)
+
+
+def load_reference_processor(folder: str, **init_kwargs):
+    """The transformers processor of the folder's ``model_type``, its tokenizer and image
+    processor read from the folder's own files (never from class defaults). Images and text
+    only: the video processor, whose class lookup needs torchvision, is left out unless
+    ``init_kwargs`` gives one."""
+    import inspect
+
+    import transformers
+    from transformers import AutoConfig, AutoImageProcessor, AutoTokenizer
+    from transformers.models.auto.processing_auto import PROCESSOR_MAPPING_NAMES
+
+    config = AutoConfig.from_pretrained(folder)
+    name = PROCESSOR_MAPPING_NAMES.get(config.model_type)
+    if not name or not hasattr(transformers, name):
+        raise LookupError(f"transformers has no processor for model_type {config.model_type!r} ({folder}); "
+                          "override reference_processor, or set no_reference on the adapter with the reason")
+    base = getattr(transformers, name)
+
+    class ImageTextProcessor(base):  # type: ignore[misc, valid-type]
+        def check_argument_for_proper_class(self, attribute_name, arg):
+            if attribute_name == "video_processor":  # None, or a stand-in without torchvision
+                return None
+            return super().check_argument_for_proper_class(attribute_name, arg)
+
+    ImageTextProcessor.__name__ = f"ImageText{base.__name__}"
+    kwargs = {"image_processor": AutoImageProcessor.from_pretrained(folder, backend="pil"),
+              "tokenizer": AutoTokenizer.from_pretrained(folder)}
+    if "video_processor" in inspect.signature(base.__init__).parameters:
+        kwargs["video_processor"] = None
+    kwargs.update(init_kwargs)
+    from transformers.utils import logging as hf_logging
+
+    verbosity = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()
+    try:
+        return ImageTextProcessor(**kwargs)
+    finally:
+        hf_logging.set_verbosity(verbosity)
 
 
 def images_for_sample(batch: CanonicalBatch, index: int, views: Sequence[str]) -> list[tuple[str, torch.Tensor]]:

@@ -29,6 +29,12 @@ class UsageError(WamcoreError):
     """A command-line argument, or a file it names, that the command cannot use."""
 
 
+class CheckpointError(WamcoreError, ValueError):
+    """A checkpoint that cannot be read or does not fit the model; names the file and key.
+    Defined here (re-exported by :mod:`wamcore.train.checkpoint`) so that the policy layer can
+    raise it without importing training."""
+
+
 def _model_in(annotation: Any) -> Any:
     """The pydantic model class inside ``annotation`` (``X | None``, ``tuple[X, ...]``, ``dict[str, X]``)."""
     from pydantic import BaseModel
@@ -110,5 +116,6 @@ def describe_parse_error(exc: Exception) -> str:
     return str(exc)
 
 
-__all__ = ["EXIT_BAD_INPUT", "ConfigError", "UsageError", "WamcoreError", "describe_parse_error", "format_validation_error",
+__all__ = ["EXIT_BAD_INPUT", "CheckpointError", "ConfigError", "UsageError", "WamcoreError", "describe_parse_error",
+           "format_validation_error",
            "invalid_message"]

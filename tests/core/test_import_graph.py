@@ -1,5 +1,7 @@
-"""No import cycles between wamcore's modules, counting every import a module makes (at its top
-or inside a function): a cycle there means two modules that cannot be read apart."""
+"""The import graph of every module under wamcore/, read from the source (ast), counting every
+import a module makes, at its top or inside a function: no cycles (two modules that cannot be
+read apart), and no import up the layers README.md draws (a lower layer that needs a higher one:
+the policy layer loading training checkpoints, say)."""
 
 import ast
 from pathlib import Path
@@ -17,42 +19,162 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
+MODULES = {_module_name(p): p for p in ROOT.rglob("*.py")}
+
+#: lowest first; a module may import its own layer and those below. A module's layer is that of
+#: its longest listed prefix. Where this differs from README.md's drawing, the code decides and
+#: the reason is given.
+LAYERS = [
+    # what everything reads: errors, atomic files, the spec models, the policy protocol
+    ["wamcore", "wamcore.errors", "wamcore.io", "wamcore.deprecation", "wamcore.protocol", "wamcore.specs",
+     "wamcore.overrides"],
+    # the backbone plugin: interface, shared adapter parts, discovery, its contract suite, shipped configs
+    ["wamcore.adapter", "wamcore.backbone", "wamcore.plugins", "wamcore.contract", "wamcore.configs"],
+    ["wamcore.vision", "wamcore.world"],
+    ["wamcore.action"],  # the expert's DiT reuses the world model's layers
+    ["wamcore.data"],  # frame caching reads vision's fingerprints; normalisation is the policy's
+    ["wamcore.policy", "wamcore.scripted"],
+    ["wamcore.train"],
+    ["wamcore.export"],  # exports are made from and loaded beside training checkpoints
+    # hub.py publishes an export with its evaluation summary and resolves the hub ids eval names
+    ["wamcore.eval", "wamcore.export.hub"],
+    ["wamcore.serve", "wamcore.bench", "wamcore.demo", "wamcore.learn"],
+    ["wamcore.cli"],
+]
+#: old names of moved modules, kept importable: they re-export their new home (a higher layer),
+#: and nothing in wamcore may import them
+SHIMS = {"wamcore.train.recipe": "wamcore.learn.recipe"}
+#: module -> (new home, names): functions that moved up a layer, still served under the old name
+#: by the module's ``__getattr__`` with a deprecation warning (that lazy import is the only edge
+#: not counted); nothing in wamcore may import them from the old place
+MOVED_NAMES = {"wamcore.policy": ("wamcore.export.loader", {"load_policy"}),
+               "wamcore.policy.runtime": ("wamcore.export.loader", {"load_policy", "load_training_policy"})}
+
+
+def _imports(name: str, path: Path) -> set[str]:
+    """The wamcore modules ``name`` imports anywhere in its source (relative imports resolved;
+    ``from pkg import module`` counts the module, ``from module import name`` the module)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.split(".")
+                parent = parent[: len(parent) - (node.level - 1)]
+                base = ".".join(parent + ([node.module] if node.module else []))
+            names = [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        for t in names:
+            while t and t not in MODULES:  # "import wamcore.a.b.name": the nearest module
+                t = t.rpartition(".")[0]
+            if t and t != name:
+                out.add(t)
+    return out
+
+
 def _graph() -> dict[str, set[str]]:
-    modules = {_module_name(p): p for p in ROOT.rglob("*.py")}
-    graph: dict[str, set[str]] = {m: set() for m in modules}
-    for name, path in modules.items():
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            targets = []
-            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                # "from pkg import module" reads the module; "from module import name" the module
-                targets = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
-                           for a in node.names]
-            elif isinstance(node, ast.Import):
-                targets = [a.name for a in node.names]
-            for t in targets:
-                if t in modules and t != name:
-                    graph[name].add(t)
+    graph = {name: _imports(name, path) for name, path in MODULES.items()}
+    for old, (new, _) in MOVED_NAMES.items():
+        graph[old].discard(new)
     return graph
 
 
-def _cycle_through(graph: dict[str, set[str]], start: str) -> list[str] | None:
-    stack = [(start, [start])]
-    seen = set()
-    while stack:
-        node, path = stack.pop()
-        for nxt in graph[node]:
-            if nxt == start:
-                return path + [start]
-            if nxt not in seen and nxt.startswith("wamcore.eval"):
-                seen.add(nxt)
-                stack.append((nxt, path + [nxt]))
-    return None
+def _layer(module: str) -> int:
+    best, found = -1, None
+    for i, layer in enumerate(LAYERS):
+        for prefix in layer:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > best:
+                best, found = len(prefix), i
+    assert found is not None, f"{module} is in no layer of LAYERS: place it"
+    return found
 
 
-def test_the_evaluation_modules_import_without_a_cycle():
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    out.append(sorted(comp))
+    return out
+
+
+def test_the_scan_sees_the_whole_package():
     graph = _graph()
-    for m in ("wamcore.eval.libero_env", "wamcore.eval.placements", "wamcore.eval.spec", "wamcore.eval.heldout"):
-        assert _cycle_through(graph, m) is None, " -> ".join(_cycle_through(graph, m))
+    assert len(graph) > 100 and "wamcore.cli.main" in graph and "wamcore.data.lerobot.reader" in graph
+    # relative imports and imports inside functions count
+    assert "wamcore.data.normalize" in graph["wamcore.data.windows"]
+    assert {"wamcore.export.loader", "wamcore.export.hub"} <= graph["wamcore.eval.policies"]
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_module_imports_itself_back():
+    cycles = _cycles(_graph())
+    assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
+
+
+def test_no_import_goes_up_the_layers():
+    graph = _graph()
+    up = sorted(f"{m} -> {d}" for m, deps in graph.items() if m not in SHIMS
+                for d in deps if _layer(d) > _layer(m))
+    assert not up, "imports up the layers (tests/core/test_import_graph.py LAYERS):\n" + "\n".join(up)
+
+
+def test_moved_names_are_only_served_to_callers_outside_wamcore():
+    import importlib
+    import warnings
+
+    for old, (new, names) in MOVED_NAMES.items():
+        for name, path in MODULES.items():
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.ImportFrom) and node.module == old:
+                    used = names & {a.name for a in node.names}
+                    assert not used, f"{name} imports {sorted(used)} from {old}; import them from {new}"
+        for n in names:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                got = getattr(importlib.import_module(old), n)
+            assert got is getattr(importlib.import_module(new), n)
+            assert any(new in str(w.message) for w in caught), (old, n)
+
+
+def test_the_shims_are_only_old_names():
+    graph = _graph()
+    for shim, new in SHIMS.items():
+        assert graph[shim] <= {new} | {m for m in graph if _layer(m) <= _layer(shim)}, shim
+        assert not [m for m, deps in graph.items() if shim in deps], f"wamcore imports the old name {shim}"
 
 
 def test_the_recipe_lives_beside_the_demo_and_train_does_not_reach_into_eval():

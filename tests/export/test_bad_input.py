@@ -12,7 +12,7 @@ from safetensors.torch import load_file, save_file
 
 from wamcore.export.loader import load_export
 from wamcore.export.manifest import ExportError
-from wamcore.policy.runtime import load_policy
+from wamcore.export.loader import load_policy
 
 
 def _rewrite(export, mutate) -> None:

@@ -13,7 +13,7 @@ from wamcore.export.inference import InferencePolicy
 from wamcore.export.loader import load_export
 from wamcore.export.manifest import ExportError, tensor_sha256
 from wamcore.export.reachability import probe_inputs
-from wamcore.policy.runtime import load_policy, load_training_policy
+from wamcore.export.loader import load_policy, load_training_policy
 from wamcore.protocol import ObservationBatch
 
 from export_helpers import ADAPTERS

@@ -37,6 +37,6 @@ def tiny_checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def learned_policy(tiny_checkpoint):
-    from wamcore.policy import load_policy
+    from wamcore.export.loader import load_policy
 
     return load_policy(tiny_checkpoint)

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from wamcore.export.hub import HubError, from_pretrained, model_card, push_to_hub, save_pretrained
-from wamcore.policy import load_policy
+from wamcore.export.loader import load_policy
 from wamcore.protocol import ObservationBatch
 
 REV_A, REV_B = "a" * 40, "0123456789abcdef0123456789abcdef01234567"
@@ -209,6 +209,59 @@ def test_a_fetched_export_runs_no_remote_code_and_fetches_no_backbone_weights(na
     assert not marker.exists()
     assert spec.trust_remote_code is False and spec.weights == "supplied" and spec.model == str(snap)
     np.testing.assert_array_equal(lp.predict(_obs(5)), load_policy(export).predict(_obs(5)))
+
+
+def test_a_local_export_folder_runs_no_remote_code_unless_the_user_asks(named_backbone, tmp_path, monkeypatch):
+    """The same export given as a folder (a downloaded copy, the hub cache's snapshot path) builds
+    its backbone with trust_remote_code off as a hub id does, whatever its config says; only the
+    explicit argument (the commands' --trust-remote-code) turns it on."""
+    from wamcore.eval.policies import resolve_policy
+    from wamcore.export.export import load_source
+    from wamcore.export.loader import load_training_policy
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    backbone, export = named_backbone
+    marker = tmp_path / "remote-code-ran"
+    evil = tmp_path / "evil-backbone"  # a model folder that asks for remote code and ships it
+    shutil.copytree(backbone, evil, ignore=shutil.ignore_patterns("*.safetensors", "*.bin"))
+    conf = json.loads((evil / "config.json").read_text())
+    conf["auto_map"] = {"AutoConfig": "configuration_evil.EvilConfig", "AutoModel": "configuration_evil.EvilConfig"}
+    (evil / "config.json").write_text(json.dumps(conf))
+    (evil / "configuration_evil.py").write_text(HOSTILE.format(marker=str(marker)))
+    snapshot = _rewrite_backbone(export, _snapshot(tmp_path / "cache", "acme/policy"), model=str(evil),
+                                 trust_remote_code=True)
+    copy = shutil.copytree(snapshot, tmp_path / "downloaded")
+    assert json.loads((copy / "config.json").read_text())["policy"]["backbone"]["trust_remote_code"] is True
+    want = load_policy(export).predict(_obs(7))
+    for loaded in (load_policy(snapshot), load_policy(copy), from_pretrained(snapshot), resolve_policy(str(copy))):
+        assert loaded.policy.adapter.spec.trust_remote_code is False
+        np.testing.assert_array_equal(loaded.predict(_obs(7)), want)
+    # a checkpoint folder whose config asks for it: the same
+    from export_helpers import write_checkpoint
+
+    from wamcore.policy.model import WorldActionPolicy
+
+    ckpt = write_checkpoint(tmp_path / "ckpt", WorldActionPolicy(load_policy(copy).config))
+    meta = json.loads((ckpt / "config.json").read_text())
+    meta["policy"]["backbone"]["trust_remote_code"] = True
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    assert load_training_policy(ckpt)[0].adapter.spec.trust_remote_code is False
+    assert load_source(ckpt).policy.adapter.spec.trust_remote_code is False
+    assert not marker.exists()
+    # asked for explicitly: honoured
+    asked = resolve_policy(str(copy), trust_remote_code=True)
+    assert asked.policy.adapter.spec.trust_remote_code is True
+
+
+def test_the_commands_that_load_policies_take_trust_remote_code():
+    from wamcore.cli.main import build_parser
+
+    parser = build_parser()
+    for argv in (["eval", "--policy", "p", "--out", "o"], ["serve", "--policy", "p"],
+                 ["record", "--policy", "p", "--preset", "smoke", "--out", "o"], ["export", "c", "o"],
+                 ["verify", "c", "e"]):
+        assert parser.parse_args(argv).trust_remote_code is False, argv[0]
+        assert parser.parse_args(argv + ["--trust-remote-code"]).trust_remote_code is True, argv[0]
 
 
 def test_policy_flags_take_hub_ids_with_a_revision(exports, tmp_path, monkeypatch, capsys):

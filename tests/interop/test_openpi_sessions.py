@@ -20,7 +20,7 @@ from openpi_client import image_tools  # noqa: E402
 from openpi_client.websocket_client_policy import WebsocketClientPolicy  # noqa: E402
 
 from wamcore.eval.libero_env import resize_with_pad  # noqa: E402
-from wamcore.policy import load_policy  # noqa: E402
+from wamcore.export.loader import load_policy  # noqa: E402
 from wamcore.protocol import ObservationBatch  # noqa: E402
 from wamcore.serve import PolicyServer, RemotePolicy  # noqa: E402
 from wamcore.serve.client import RemotePolicyError  # noqa: E402

@@ -342,3 +342,21 @@ def test_success_vs_steps_draws_each_validation_set_and_its_replay(tmp_path):
                                                                                                       (4000, 2)]
     assert got["points"]["val_heldout/subgoal/libero_object"][0]["episodes"] == 3
     assert got["baselines"] == {"val_train/replay_nearest_clean/libero_object": 0.25}
+
+
+def test_learn_spec_writes_a_splits_eval_spec_for_wamcore_eval(tmp_path, capsys):
+    from wamcore.cli.main import main
+    from wamcore.eval.spec import load_spec
+
+    out = tmp_path / "val.json"
+    assert main(["learn", "spec", "--size", "cpu_roam", "--split", "val_heldout", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert load_spec(str(out)) == val_spec(ROAM, ROAM.val[1])
+    assert main(["learn", "spec", "--split", "test", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert load_spec(str(out)) == make_test_spec(ROAM)
+    assert main(["learn", "spec", "--split", "record", "--draw", "1", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert load_spec(str(out)).placements.seed == 3001
+    assert main(["learn", "spec", "--split", "val_nope"]) == 2
+    assert "this size's splits are ['test', 'val_train', 'val_heldout', 'record']" in capsys.readouterr().err

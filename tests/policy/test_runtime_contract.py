@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from wamcore.data.synthetic import build_synthetic_dataset
+from wamcore.export.loader import load_policy
 from wamcore.policy.presets import tiny_policy_config
-from wamcore.policy.runtime import ObservationError, load_policy
+from wamcore.policy.runtime import ObservationError
 from wamcore.protocol import ObservationBatch
 from wamcore.train.config import RunConfig
 from wamcore.train.loop import train

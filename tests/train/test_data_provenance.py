@@ -30,7 +30,7 @@ def shifted_val(tmp_path_factory):
 
 def test_statistics_come_from_the_training_episodes_only(shifted_val, run_factory, tmp_path):
     from wamcore.export.export import export_checkpoint
-    from wamcore.policy.runtime import load_policy
+    from wamcore.export.loader import load_policy
 
     ds = LeRobotDataset(shifted_val)
     lo, hi = ds.episode_range(1)[1], ds.num_frames  # frames of the held-out episode 2

@@ -77,7 +77,7 @@ def test_loaders_take_the_average_when_it_is_there(synthetic_dataset, run_factor
     from wamcore.export.export import export_checkpoint
     from wamcore.export.loader import read_manifest
     from wamcore.export.verify import verify_export
-    from wamcore.policy.runtime import load_training_policy
+    from wamcore.export.loader import load_training_policy
 
     run = run_factory(synthetic_dataset, tmp_path / "a", stage2={"ema": {"decay": 0.5}})
     ckpt = train(run, Stage2Runner(), progress=False).final_checkpoint

@@ -25,7 +25,7 @@ def test_statistics_are_those_of_the_training_tokens_and_travel_with_the_weights
                                                                                   tmp_path):
     from wamcore.export.export import export_checkpoint
     from wamcore.export.reachability import RETAINED
-    from wamcore.policy.runtime import load_policy
+    from wamcore.export.loader import load_policy
 
     run = _run(run_factory, synthetic_dataset, tmp_path)
     runner = Stage2Runner()

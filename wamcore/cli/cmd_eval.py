@@ -34,8 +34,11 @@ def register(sub) -> None:
     learned.add_argument("--guidance-scale", type=float, metavar="S",
                          help="language classifier-free guidance v_u + S (v_c - v_u) (1: off; needs a policy "
                               "trained with loss.instruction_dropout > 0); default: saved")
+    from wamcore.cli.flags import add_trust_remote_code
     from wamcore.overrides import add_set_arg
     from wamcore.serve.openpi import add_layout_args
+
+    add_trust_remote_code(learned)
 
     add_set_arg(p)  # fields of the eval spec (trials_per_task=5, suites.0.tasks=[0,1])
     key = p.add_mutually_exclusive_group()
@@ -95,7 +98,8 @@ def run(args) -> int:
                                            ("chunk_ensemble", args.chunk_ensemble),
                                            ("guidance_scale", args.guidance_scale)) if v is not None}
             policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision,
-                                    weights=args.weights, inference=inference)
+                                    weights=args.weights, inference=inference,
+                                    trust_remote_code=args.trust_remote_code)
             info = {"policy": args.policy, "name": policy.metadata().get("name"),
                     **({"revision": args.revision} if args.revision else {}),
                     **({"weights": args.weights} if args.weights != "auto" else {}),

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from wamcore.cli.flags import Deprecated
+from wamcore.cli.flags import Deprecated, add_trust_remote_code
 
 
 def register(sub) -> None:
@@ -15,6 +15,7 @@ def register(sub) -> None:
     p.add_argument("--weights", choices=["auto", "raw", "ema"], default="auto",
                    help="the checkpoint's raw weights or their moving average (train.ema); auto: the "
                         "average where the checkpoint has one (default)")
+    add_trust_remote_code(p)
     p.set_defaults(func=run_export)
 
     v = sub.add_parser("verify", help="check an export against its training checkpoint, key by key")
@@ -23,6 +24,7 @@ def register(sub) -> None:
     v.add_argument("--device", default="cpu")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_trust_remote_code(v)
     v.add_argument("--json-out", help="also write the result as JSON to this file")
     # ``--out`` is a folder in the other commands; here it was this file
     v.add_argument("--out", dest="json_out", action=Deprecated, new_flag="--json-out",
@@ -36,7 +38,7 @@ def run_export(args) -> int:
 
     try:
         result = export_checkpoint(args.checkpoint, args.out, device=args.device, overwrite=args.overwrite,
-                                   seed=args.seed, weights=args.weights)
+                                   seed=args.seed, weights=args.weights, trust_remote_code=args.trust_remote_code)
     except FileExistsError as exc:
         raise UsageError(f"{exc}; --overwrite replaces it") from exc
     s = result.summary()
@@ -53,7 +55,8 @@ def run_verify(args) -> int:
     from wamcore.export.verify import verify_export
     from wamcore.io import atomic_write_json
 
-    report = verify_export(args.checkpoint, args.export, device=args.device, seed=args.seed)
+    report = verify_export(args.checkpoint, args.export, device=args.device, seed=args.seed,
+                           trust_remote_code=args.trust_remote_code)
     if args.json_out:
         atomic_write_json(args.json_out, report.to_json())
     print(json.dumps(report.to_json(), indent=2) if args.json else report.text())

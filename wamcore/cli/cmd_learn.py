@@ -67,6 +67,12 @@ def register(sub) -> None:
     g = own.add_parser("ledger", help="the test ledger of a recipe run: how many test evaluations it has had")
     g.add_argument("out", help="the recipe run's --out folder")
     g.set_defaults(func=ledger)
+    sp = own.add_parser("spec", help="the eval spec of a size's split (test, a val set, record) for wamcore eval --spec")
+    sp.add_argument("--size", default="cpu_roam", help="a named size or a size file (default cpu_roam)")
+    sp.add_argument("--split", required=True, help="test, the name of one of the size's val sets, or record")
+    sp.add_argument("--draw", type=int, default=None, metavar="K", help="full draw K of the size (the recording's seed)")
+    sp.add_argument("--out", default=None, help="write the spec here (atomically) as well as to stdout")
+    sp.set_defaults(func=split_spec_cmd)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -98,6 +104,22 @@ def index(args) -> int:
         print(json.dumps(write_index(args.root), indent=2))
     except (ValueError, OSError) as exc:
         raise UsageError(str(exc)) from exc
+    return 0
+
+
+def split_spec_cmd(args) -> int:
+    from wamcore.errors import UsageError
+    from wamcore.io import atomic_write_text
+    from wamcore.learn.recipe import load_size, split_spec, with_draw
+
+    try:
+        size = load_size(args.size) if args.draw is None else with_draw(load_size(args.size), args.draw)
+        text = split_spec(size, args.split).to_json()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    if args.out:
+        atomic_write_text(args.out, text + "\n")
+    print(text)
     return 0
 
 

@@ -31,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--placement-seed", type=int, default=None, help="seed of the wide placements (>= 1000)")
     p.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"], help="offscreen rendering backend")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from wamcore.cli.flags import add_trust_remote_code
+
+    add_trust_remote_code(p)
     p.set_defaults(func=run)
 
 
@@ -91,7 +94,8 @@ def run(args) -> int:
         if args.after_success_steps is not None:
             opts["after_success_steps"] = args.after_success_steps
         options = RecordOptions(**opts)
-        policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision)
+        policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision,
+                                trust_remote_code=args.trust_remote_code)
         info = {"policy": args.policy, "name": policy.metadata().get("name"),
                 **({"revision": args.revision} if args.revision else {})}
     except (ValueError, ValidationError, OSError, TypeError) as exc:  # a --preset, option or --policy it cannot use

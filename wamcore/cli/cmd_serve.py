@@ -41,6 +41,9 @@ def register(sub) -> None:
     learned.add_argument("--guidance-scale", type=float, metavar="S",
                          help="language classifier-free guidance v_u + S (v_c - v_u) (1: off; needs a policy "
                               "trained with loss.instruction_dropout > 0); default: saved")
+    from wamcore.cli.flags import add_trust_remote_code
+
+    add_trust_remote_code(learned)
     add_layout_args(p)
     p.set_defaults(func=run)
 
@@ -67,7 +70,7 @@ def run(args) -> int:
                                        ("chunk_ensemble", args.chunk_ensemble),
                                            ("guidance_scale", args.guidance_scale)) if v is not None}
         policy = resolve_policy(args.policy, horizon=args.horizon, revision=args.revision, weights=args.weights,
-                                inference=inference)
+                                inference=inference, trust_remote_code=args.trust_remote_code)
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
         server = PolicyServer(policy, host=args.host, port=args.port, protocol=args.protocol, layout=layout,
                               max_frame_bytes=max(1, int(args.max_frame_mb * 2**20)), api_key=api_key,

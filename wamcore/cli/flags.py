@@ -24,3 +24,11 @@ def add_no_progress(p: argparse.ArgumentParser, what: str = "no progress bars") 
     p.add_argument("--no-progress", action="store_true", help=what)
     p.add_argument("--quiet", dest="no_progress", nargs=0, action=Deprecated, new_flag="--no-progress",
                    help="deprecated spelling of --no-progress")
+
+
+def add_trust_remote_code(p: argparse.ArgumentParser) -> None:
+    """``--trust-remote-code``: the only way to build a checkpoint's or export's backbone with the
+    remote code its saved config allows; without it every folder and hub id loads with it off."""
+    p.add_argument("--trust-remote-code", action="store_true",
+                   help="build the backbone with the model code its saved config points to (off by default for "
+                        "every checkpoint, export and hub id, whatever the saved config says)")

@@ -114,10 +114,11 @@ def check_policy(policy: Any, where: str) -> ActionChunkPolicy:
 
 
 def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None, weights: str = "auto",
-                   inference: dict | None = None) -> ActionChunkPolicy:
+                   inference: dict | None = None, trust_remote_code: bool = False) -> ActionChunkPolicy:
     """Build the policy that ``--policy REF`` names; ``revision`` pins a hub id (``org/name``: a
     deploy export or stage-2 checkpoint fetched through :func:`wamcore.export.hub.from_pretrained`,
-    JSON and safetensors only, no remote code)."""
+    JSON and safetensors only, no remote code). A checkpoint or export, folder or hub id, builds
+    its backbone with ``trust_remote_code`` off unless ``trust_remote_code`` (``--trust-remote-code``)."""
     from wamcore.export.hub import from_pretrained, is_hub_id
 
     if revision is not None and not is_hub_id(ref):
@@ -126,7 +127,8 @@ def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None, weig
         raise ValueError(f"--weights, --sample-temperature and --chunk-ensemble apply to a checkpoint or export "
                          f"folder, not --policy {ref}")
     if is_hub_id(ref):
-        return check_policy(from_pretrained(ref, revision=revision), f"wamcore.export.hub.from_pretrained({ref!r})")
+        return check_policy(from_pretrained(ref, revision=revision, trust_remote_code=trust_remote_code),
+                            f"wamcore.export.hub.from_pretrained({ref!r})")
     if ref == "zero":
         return ZeroPolicy(horizon)
     if ref.startswith("replay:"):
@@ -152,12 +154,13 @@ def resolve_policy(ref: str, horizon: int = 8, revision: str | None = None, weig
     path = Path(ref)
     if path.exists():
         try:
-            from wamcore.policy import load_policy
+            from wamcore.export.loader import load_policy
         except ImportError as exc:
-            raise ValueError(f"--policy {ref}: loading a checkpoint folder needs wamcore.policy.load_policy, "
+            raise ValueError(f"--policy {ref}: loading a checkpoint folder needs wamcore.export.loader.load_policy, "
                              f"not available here ({exc})") from exc
-        return check_policy(load_policy(path, weights=weights, inference=inference),
-                            f"wamcore.policy.load_policy({ref!r})")
+        return check_policy(load_policy(path, weights=weights, inference=inference,
+                                        trust_remote_code=trust_remote_code),
+                            f"wamcore.export.loader.load_policy({ref!r})")
     if ":" in ref:
         from wamcore.eval.worker import load_callable
 

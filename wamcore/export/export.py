@@ -54,9 +54,11 @@ class SourcePolicy:
 
 
 def load_source(checkpoint: str | Path, device: str | torch.device = "cpu",
-                build: SourceBuilder | None = None, weights: str = "auto") -> SourcePolicy:
+                build: SourceBuilder | None = None, weights: str = "auto",
+                trust_remote_code: bool = False) -> SourcePolicy:
     """The training policy from a stage-2 checkpoint, loaded strictly, plus its tensors as
-    stored: ``weights`` ``auto`` (the moving average where the run kept one), ``raw`` or ``ema``."""
+    stored: ``weights`` ``auto`` (the moving average where the run kept one), ``raw`` or ``ema``.
+    The backbone is built with ``trust_remote_code`` off unless ``trust_remote_code``."""
     from wamcore.policy.model import WorldActionPolicy
 
     from wamcore.policy.config import with_supplied_weights
@@ -64,7 +66,7 @@ def load_source(checkpoint: str | Path, device: str | torch.device = "cpu",
     ckpt = open_checkpoint(checkpoint, kind="stage2")
     config = PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json"))
     # built without pretrained weights (the checkpoint supplies every tensor); the export records ``config``
-    policy = (build or WorldActionPolicy)(with_supplied_weights(config))
+    policy = (build or WorldActionPolicy)(with_supplied_weights(config, trust_remote_code=trust_remote_code))
     which = ckpt.resolve_weights(weights)
     tensors = ckpt.weights(which)
     load_into(policy, tensors, ckpt.weights_file(which))
@@ -96,11 +98,13 @@ def inference_keys(classification: Classification) -> list[str]:
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, *, device: str | torch.device = "cpu",
                       overwrite: bool = False, seed: int = 0, build_source: SourceBuilder | None = None,
-                      build_inference: Callable | None = None, weights: str = "auto") -> ExportResult:
+                      build_inference: Callable | None = None, weights: str = "auto",
+                      trust_remote_code: bool = False) -> ExportResult:
     out = Path(out)
     if out.exists() and not overwrite:  # before the (slow) trace
         raise FileExistsError(f"{out}: already exists (refusing to overwrite)")
-    src = load_source(checkpoint, device=device, build=build_source, weights=weights)
+    src = load_source(checkpoint, device=device, build=build_source, weights=weights,
+                      trust_remote_code=trust_remote_code)
     probes = probe_inputs(src.policy, seed=seed, device=device)
     logger.info("tracing what inference reaches in %s", src.path)
     trace = trace_reachability(src.policy, probes)
@@ -136,19 +140,20 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, *, device: str | 
             probes=trace.probes,
         )
         atomic_write_json(tmp / MANIFEST_FILE, manifest.to_json())
-        _replay(tmp, trace, probes, device, build_inference)
+        _replay(tmp, trace, probes, device, build_inference, trust_remote_code)
     counts = count_table({k: t.numel() for k, t in src.tensors.items()}, cls.classes)
     logger.info("exported %s -> %s: %d tensors retained, %d removed", src.path, out, len(retained),
                 len(cls.classes) - len(retained))
     return ExportResult(out, trace, cls, counts, src.weights)
 
 
-def _replay(folder: Path, trace: ReachabilityTrace, probes, device, build_inference) -> None:
+def _replay(folder: Path, trace: ReachabilityTrace, probes, device, build_inference,
+            trust_remote_code: bool = False) -> None:
     """Load the written folder with the production loader; every probe must give the
     source policy's actions bit for bit."""
     from wamcore.export.loader import load_export
 
-    policy, _ = load_export(folder, device=device, build=build_inference)
+    policy, _ = load_export(folder, device=device, build=build_inference, trust_remote_code=trust_remote_code)
     for p in probes:
         got = policy.predict(p.obs, p.state, noise=p.noise, fast=p.fast).detach().cpu()
         if not bitwise_equal(got, trace.outputs[p.name]):

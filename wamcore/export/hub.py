@@ -72,29 +72,35 @@ def resolve(id_or_folder: str | Path, *, revision: str | None = None, cache_dir:
 
 def from_pretrained(id_or_folder: str | Path, *, revision: str | None = None, cache_dir: str | Path | None = None,
                     local_files_only: bool = False, token: str | bool | None = None,
-                    device: str | torch.device = "cpu", seed: int = 0, fast: bool = True):
+                    device: str | torch.device = "cpu", seed: int = 0, fast: bool = True,
+                    trust_remote_code: bool = False):
     """A ready policy (:class:`wamcore.policy.runtime.LearnedPolicy`) from a deploy export or a stage-2
-    checkpoint, given as a folder or a hub id (``revision`` pins it)."""
-    from wamcore.policy.runtime import load_policy
+    checkpoint, given as a folder or a hub id (``revision`` pins it). The backbone is built with
+    ``trust_remote_code`` off however the path is written (a hub id, its cache snapshot folder, a
+    downloaded copy), unless ``trust_remote_code``: the user's explicit ``--trust-remote-code``
+    (a hub id's code files are never fetched, so it can only run code already on disk)."""
+    from wamcore.export.loader import load_policy
 
     hub = dict(cache_dir=cache_dir, local_files_only=local_files_only, token=token)
     fetched = not Path(id_or_folder).is_dir()
     folder = resolve(id_or_folder, revision=revision, **hub)
     if not (folder / MANIFEST_FILE).is_file() and not (folder / CONFIG_FILE).is_file():
         raise HubError(f"{folder}: neither a deploy export ({MANIFEST_FILE}) nor a checkpoint ({CONFIG_FILE})")
-    prepare = (lambda config: fetched_config(config, **hub)) if fetched else None
-    return load_policy(folder, device=device, seed=seed, fast=fast, prepare=prepare)
+    prepare = (lambda config: fetched_config(config, trust_remote_code=trust_remote_code, **hub)) if fetched else None
+    return load_policy(folder, device=device, seed=seed, fast=fast, prepare=prepare,
+                       trust_remote_code=trust_remote_code)
 
 
 def fetched_config(config, *, cache_dir: str | Path | None = None, local_files_only: bool = False,
-                   token: str | bool | None = None):
-    """The config to build a fetched export or checkpoint from: ``trust_remote_code`` off, and a
+                   token: str | bool | None = None, trust_remote_code: bool = False):
+    """The config to build a fetched export or checkpoint from: ``trust_remote_code`` off (unless
+    asked for), and a
     backbone or vision model named by hub id resolved through the same cache, config, tokenizer
     and processor files only (:data:`MODEL_FILE_PATTERNS`), pinned by its recorded revision."""
     from wamcore.policy.config import PolicyConfig
 
     data = config.model_dump(mode="json")
-    data["backbone"]["trust_remote_code"] = False
+    data["backbone"]["trust_remote_code"] = bool(trust_remote_code)
     for section in (data["backbone"], data["vision"]):
         if section.get("model") and is_hub_id(section["model"]):
             section["model"] = str(resolve(section["model"], revision=section.get("revision"), cache_dir=cache_dir,

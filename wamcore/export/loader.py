@@ -7,6 +7,7 @@ mismatch is an :class:`ExportError` naming the file and key.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Callable
 
@@ -19,7 +20,9 @@ from wamcore.export.manifest import (
     dtype_name, file_sha256, read_json, read_safetensors, tensor_sha256,
 )
 from wamcore.policy.config import ConfigError, PolicyConfig
-from wamcore.train.checkpoint import load_into
+from wamcore.train.checkpoint import CheckpointError, load_into, open_checkpoint, with_implied_fields
+
+logger = logging.getLogger(__name__)
 
 InferenceBuilder = Callable[[PolicyConfig, list[str]], nn.Module]
 #: turns the config an export or checkpoint records into the one its policy is built from
@@ -55,13 +58,16 @@ def check_tensors(folder: Path, manifest: Manifest, tensors: dict[str, torch.Ten
 
 
 def load_export(path: str | Path, device: str | torch.device = "cpu",
-                build: InferenceBuilder | None = None, prepare: ConfigHook | None = None) -> tuple[nn.Module, Normalizer]:
+                build: InferenceBuilder | None = None, prepare: ConfigHook | None = None,
+                trust_remote_code: bool = False) -> tuple[nn.Module, Normalizer]:
     """The inference-only policy of an export folder, loaded strictly, and its normaliser.
 
     ``build(config, pruned_modules)`` makes the module to load into (default:
     :class:`wamcore.export.inference.InferencePolicy`), from the recorded config with the
     backbone and encoder built without pretrained weights (the export supplies every tensor;
-    ``with_supplied_weights``), then ``prepare(config)`` if given (the hub loader's).
+    ``with_supplied_weights``), then ``prepare(config)`` if given (the hub loader's). The
+    backbone's ``trust_remote_code`` is off whatever the export's config says, unless
+    ``trust_remote_code`` (the user's explicit ``--trust-remote-code``).
     """
     from wamcore.policy.config import with_supplied_weights
 
@@ -78,7 +84,8 @@ def load_export(path: str | Path, device: str | torch.device = "cpu",
             raise ExportError(f"{p}: file not found")
         if file_sha256(p) != manifest.files[name].sha256:
             raise ExportError(f"{p}: SHA-256 differs from {MANIFEST_FILE} (the file was changed after export)")
-    cfg_file = read_json(folder / CONFIG_FILE)
+    # an export saved before a field existed reads it at the value it was made with
+    cfg_file = with_implied_fields(read_json(folder / CONFIG_FILE))
     if cfg_file.get("format") != FORMAT or "policy" not in cfg_file:
         raise ExportError(f"{folder / CONFIG_FILE}: not a deploy export config (field 'format' / 'policy')")
     try:
@@ -92,7 +99,7 @@ def load_export(path: str | Path, device: str | torch.device = "cpu",
     if file_sha256(folder / MODEL_FILE) != manifest.files[MODEL_FILE].sha256:
         raise ExportError(f"{folder / MODEL_FILE}: SHA-256 differs from {MANIFEST_FILE} (header or metadata changed)")
 
-    built = with_supplied_weights(config)
+    built = with_supplied_weights(config, trust_remote_code=trust_remote_code)
     policy = (build or build_inference_policy)(prepare(built) if prepare else built, list(manifest.pruned_modules))
     given = dict(tensors)
     pruned = list(manifest.pruned_modules)
@@ -112,4 +119,65 @@ def load_export(path: str | Path, device: str | torch.device = "cpu",
     return policy.to(device).eval(), normalizer
 
 
-__all__ = ["check_tensors", "load_export", "read_manifest"]
+# ---------------------------------------------------------------- policies for evaluation
+# (here, not in wamcore.policy: they read training checkpoints and deploy exports, two layers up)
+
+
+def load_training_policy(path: str | Path, device: str | torch.device = "cpu", prepare=None, weights: str = "auto",
+                         trust_remote_code: bool = False) -> tuple[WorldActionPolicy, Normalizer]:
+    """The full (training) policy from a stage-2 checkpoint folder, loaded strictly; built
+    without pretrained weights (the checkpoint supplies every tensor) and with the backbone's
+    ``trust_remote_code`` off unless ``trust_remote_code``, then ``prepare(config)``.
+    ``weights``: ``auto`` (the moving average where the run kept one), ``raw`` or ``ema``."""
+    from wamcore.policy.config import with_supplied_weights
+    from wamcore.policy.model import WorldActionPolicy
+
+    ckpt = open_checkpoint(path, kind="stage2")
+    config = with_supplied_weights(PolicyConfig.from_dict(ckpt.policy_config, source=str(ckpt.path / "config.json")),
+                                   trust_remote_code=trust_remote_code)
+    policy = WorldActionPolicy(prepare(config) if prepare else config)
+    load_into(policy, ckpt.weights(weights), ckpt.weights_file(weights))
+    norm = ckpt.normalization()
+    if norm is None:
+        raise CheckpointError(f"{ckpt.path / 'normalization.json'}: missing")
+    normalizer = Normalizer.from_json(norm, source=str(ckpt.path / "normalization.json"))
+    policy.normalizer = normalizer
+    return policy.to(device).eval(), normalizer
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu", seed: int = 0, fast: bool = True,
+                prepare=None, weights: str = "auto", inference: dict[str, float] | None = None,
+                trust_remote_code: bool = False) -> LearnedPolicy:
+    """A policy for evaluation from a stage-2 checkpoint or a deploy export folder (``prepare``:
+    a config hook, see :func:`wamcore.export.loader.load_export`). ``weights`` (checkpoints
+    only; an export holds the weights it was made from): ``auto`` takes the moving average
+    where the run kept one (``train.ema``), ``raw`` the trained weights, ``ema`` the average
+    or an error. ``inference``: inference-only fields of the expert to use instead of the saved
+    ones (INFERENCE_FIELDS: ``sample_temperature``, ``chunk_ensemble``, ``num_integration_steps``).
+    ``trust_remote_code``: build the backbone with the saved config's remote code allowed; off by
+    default for every folder, whatever its config says (only the user's explicit flag turns it on)."""
+    from wamcore.policy.runtime import LearnedPolicy, with_inference
+
+    path = Path(path)
+    if torch.device(device).type == "cpu":
+        from wamcore.train.allocator import keep_freed_memory
+
+        keep_freed_memory()  # speed only (see wamcore.train.allocator)
+    if (path / "manifest.json").is_file():
+        policy, normalizer = load_export(path, device=device, prepare=prepare, trust_remote_code=trust_remote_code)
+        kind, used = "deploy export", "export"
+    else:
+        policy, normalizer = load_training_policy(path, device=device, prepare=prepare, weights=weights,
+                                                  trust_remote_code=trust_remote_code)
+        used = open_checkpoint(path).resolve_weights(weights)
+        kind = f"stage-2 checkpoint ({used} weights)"
+    if inference:
+        # the config (chunk_ensemble, read here) and the expert's own spec (its sampler reads it)
+        policy.config = with_inference(policy.config, inference)
+        policy.expert.spec = policy.config.expert
+    logger.info("loaded the %s %s (backbone %s) on %s", kind, path, policy.config.backbone.adapter, device)
+    return LearnedPolicy(policy, normalizer, device=device, seed=seed, fast=fast, source=str(path),
+                         weights=used)
+
+
+__all__ = ["check_tensors", "load_export", "load_policy", "load_training_policy", "read_manifest"]

@@ -67,14 +67,16 @@ class VerifyReport:
 
 def verify_export(checkpoint: str | Path, export: str | Path, *, device: str | torch.device = "cpu",
                   seed: int = 0, build_source: SourceBuilder | None = None,
-                  build_inference: Callable | None = None, load: bool = True) -> VerifyReport:
+                  build_inference: Callable | None = None, load: bool = True,
+                  trust_remote_code: bool = False) -> VerifyReport:
     from wamcore.export.loader import load_export, read_manifest
 
     report = VerifyReport(str(checkpoint), str(export))
     bad = report.problems
     export = Path(export)
     manifest = read_manifest(export)  # unreadable manifest: nothing to verify against
-    src = load_source(checkpoint, device=device, build=build_source, weights=manifest.source.weights)
+    src = load_source(checkpoint, device=device, build=build_source, weights=manifest.source.weights,
+                      trust_remote_code=trust_remote_code)
     model_path = export / MODEL_FILE
     if file_sha256(src.weights_path) != manifest.source.model_sha256:
         bad.append(f"{export / MANIFEST_FILE}: source.model_sha256 is not the SHA-256 of "
@@ -148,7 +150,7 @@ def verify_export(checkpoint: str | Path, export: str | Path, *, device: str | t
                    f"{cls.pruned_modules}")
     if load and not bad:
         try:
-            load_export(export, device=device, build=build_inference)
+            load_export(export, device=device, build=build_inference, trust_remote_code=trust_remote_code)
         except ExportError as exc:
             bad.append(f"production loader: {exc}")
     report.checked = {**n, "source_keys": len(source_keys),

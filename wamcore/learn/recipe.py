@@ -275,6 +275,20 @@ def test_spec(size: RecipeSize):
 test_spec.__test__ = False  # not a pytest test when imported into a test module
 
 
+def split_spec(size: RecipeSize, split: str):
+    """The eval spec of a named split of a size: ``test``, a ``val`` set's name or ``record`` (the
+    recording's placements), for ``wamcore eval --spec`` on any policy or export."""
+    names = ["test", *(v.name for v in size.val), "record"]
+    if split == "test":
+        return test_spec(size)
+    if split == "record":
+        return record_spec(size)
+    for v in size.val:
+        if v.name == split:
+            return val_spec(size, v)
+    raise ValueError(f"--split {split!r}: this size's splits are {names}")
+
+
 def own_spec(size: RecipeSize):
     """The recording's spec with cameras on, over its training placements (trial k = demonstration
     k; the held-out last ``val_episodes`` are left out): rung 2 of the ladder. One task only."""
@@ -483,8 +497,8 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
         timed(f"stage2_{tag}", stage2)
     spec = eval_spec(cfg)
     if "eval" in steps:
-        from wamcore.policy.runtime import load_policy
-        from wamcore.train.tracking import log_eval_summary
+        from wamcore.export.loader import load_policy
+        from wamcore.train.tracking import log_eval_summaries
 
         def evaluate():
             found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
@@ -492,7 +506,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
                 raise RuntimeError(f"{run.stage2.output_dir}: no stage-2 checkpoint to evaluate")
             # the last checkpoint first: it is the result; the curve's points follow
             wanted = [max(found)] + sorted(set(cfg.eval_checkpoints) & set(found))
-            rows = {}
+            rows, logged = {}, []
             for step in dict.fromkeys(wanted):
                 folder = out / "eval" / tag / f"step-{step:08d}"
                 curve = step != max(found) and cfg.curve_trials is not None
@@ -502,14 +516,15 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
                                    video=step == max(found), video_fps=cfg.video_fps, progress=progress,
                                    mujoco_gl=mujoco_gl,
                                    policy_info={"policy": str(found[step]), "name": run.policy.name})
-                log_eval_summary(found[step], summary)  # to the stage-2 tracker run, when it has one
+                logged.append((found[step], summary))
                 rows[step] = summary["pooled"]
+            log_eval_summaries(logged)  # to the stage-2 tracker run, when it has one: in step order
             return rows
 
         timed(f"eval_{tag}", evaluate)
     if "val" in steps:
         from wamcore.eval.protocol import provenance, write_provenance
-        from wamcore.policy.runtime import load_policy
+        from wamcore.export.loader import load_policy
 
         def validate():
             found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}
@@ -542,7 +557,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             provenance,
             write_provenance,
         )
-        from wamcore.policy.runtime import load_policy
+        from wamcore.export.loader import load_policy
 
         def test():
             step = cfg.test_checkpoint
@@ -563,7 +578,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
 
         timed(f"test_{tag}", test)
     if "own" in steps:
-        from wamcore.policy.runtime import load_policy
+        from wamcore.export.loader import load_policy
 
         def own():
             found = {int(p.name.split("-")[1]): p for p in checkpoints(Path(run.stage2.output_dir))}

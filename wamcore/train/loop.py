@@ -27,8 +27,8 @@ from wamcore.data.windows import StartOversampled, collate
 from wamcore.io import append_jsonl, atomic_write_json, atomic_write_text, library_versions
 from wamcore.policy.config import RENAMED_LOSS_KEYS, ConfigError
 from wamcore.train import distributed as D
-from wamcore.train.checkpoint import (EMA_FILE, EMA_MASTERS_FILE, load_into, load_optimizer, open_checkpoint,
-                                      save_checkpoint)
+from wamcore.train.checkpoint import (EMA_FILE, EMA_MASTERS_FILE, IMPLIED_BY_ABSENCE, load_into, load_optimizer,
+                                      open_checkpoint, save_checkpoint)
 from wamcore.train.config import RunConfig, TrainSpec
 from wamcore.train.ema import WeightAverage
 from wamcore.train.precision import MasterWeights
@@ -169,10 +169,9 @@ RESUME_FREE |= RESUME_FREE_FIELDS  # experiment tracking (wamcore.train.tracking
 RENAMED_FIELDS = {f"policy.loss.{old}": f"policy.loss.{new}" for old, new in RENAMED_LOSS_KEYS.items()}
 
 
-#: dotted field -> the value a checkpoint saved before the field existed was trained with
-ADDED_FIELDS = {"train.sampling.start_frames": 0, "train.sampling.start_weight": 1,
-                "train.sampling.at_gripper_changes": False,
-                "policy.expert.visual_standardize": False, "policy.expert.visual_std_floor": 0.1}
+#: dotted field -> the value a checkpoint saved before the field existed was trained with; the
+#: table is the checkpoint reader's, which applies it to every saved config it opens
+ADDED_FIELDS = IMPLIED_BY_ABSENCE
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:

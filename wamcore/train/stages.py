@@ -573,6 +573,8 @@ def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_e
         raise ConfigError(f"{ckpt.path / 'config.json'}: data.val_episodes is {data.get('val_episodes', 0)}: the health "
                           "report is computed on held-out episodes; give --val-episodes N (N >= 1)")
     policy = {k: v for k, v in ckpt.meta["policy"].items() if k != "observation"}
+    # a saved config never runs remote code (as every checkpoint and export load; with_supplied_weights)
+    policy["backbone"] = {**policy["backbone"], "trust_remote_code": False}
     train_spec = {**ckpt.meta["train"], "init_from": None, "allow_random_teacher": True,
                   "health": {**ckpt.meta["train"].get("health", {}), "check": True}}
     run = RunConfig.model_validate({"policy": policy, "data": data, kind: train_spec})
