@@ -177,7 +177,7 @@ def open_loop(args) -> int:
     from wamcore.data.lerobot import LeRobotDataset
     from wamcore.eval.open_loop import open_loop_error
     from wamcore.io import atomic_write_json
-    from wamcore.policy.runtime import load_policy
+    from wamcore.export.loader import load_policy
 
     ds = LeRobotDataset(args.dataset)
     episodes = _episodes(args.episodes, ds.num_episodes, args.val_episodes)
