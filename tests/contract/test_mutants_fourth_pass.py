@@ -285,10 +285,21 @@ class DropsStopWords(Qwen3VLAdapter):
         return super().reference_prompt(_without_stop_words(batch))
 
 
+class ZeroPositionTable(Qwen3VLAdapter):
+    """Keeps the vision tower's position table zero-initialised in the tiny preset (as some
+    models' own _init_weights leave it), so the image grid never reaches the model."""
+
+    def build_backbone(self, spec):
+        model = super().build_backbone(spec)
+        with torch.no_grad():
+            model.visual.pos_embed.weight.zero_()
+        return model
+
+
 MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInAClosure, SortsByLength,
            KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures, HardCodedImageBudget,
            IgnoresQueryOrder, BlankKeepsPrevious, ParameterFreeAlignment, FrameCache,
-           ViewsBySet, SquareBeforeTiling, DropsStopWords)
+           ViewsBySet, SquareBeforeTiling, DropsStopWords, ZeroPositionTable)
 for cls in MUTANTS:
     cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
 
@@ -314,6 +325,7 @@ CASES = [
     (SquareBeforeTiling, "reference_inputs", 17, "is not the batch's image"),
     (DropsStopWords, "reference_inputs", 17, "does not contain its instruction"),
     (DropsStopWords, "model_inputs", 20, "does not contain its instruction"),
+    (ZeroPositionTable, "query_influence", 2, "'visual.pos_embed.weight' is zero everywhere"),
 ]
 
 

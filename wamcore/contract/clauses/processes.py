@@ -30,6 +30,8 @@ _digests: dict[tuple[str, str, int], dict[str, Any]] = {}
 
 _SCRIPT = r"""
 import importlib, importlib.util, json, sys
+# the parent's import path, so an adapter it imported from a source folder imports here too
+sys.path[:0] = [p for p in json.loads(sys.argv[2]) if p not in sys.path]
 import torch
 torch.set_num_threads(1)
 from wamcore.contract.clauses.processes import prepared_digest
@@ -120,7 +122,8 @@ def _start_second_process(classes: list[type[BackboneAdapter]], hash_seed: int) 
     items = [(_key(c), c.__module__, getattr(sys.modules.get(c.__module__), "__file__", None), c.__qualname__)
              for c in classes]
     env = {**os.environ, "PYTHONHASHSEED": str(hash_seed), "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-c", _SCRIPT, json.dumps(items)], env=env, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-c", _SCRIPT, json.dumps(items), json.dumps(sys.path)], env=env,
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 

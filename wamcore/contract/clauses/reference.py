@@ -539,10 +539,18 @@ def check_model_inputs(subject: ContractSubject, examples: int) -> dict[str, Any
                 if got_i.shape != want_i.shape or not torch.equal(got_i.long().cpu(), want_i.long().cpu()):
                     first = [int(v) for v in got_i.reshape(-1, got_i.shape[-1])[0, :4]]
                     ref_first = [int(v) for v in want_i.reshape(-1, want_i.shape[-1])[0, :4]]
+                    offset = (got_i.long().cpu() - want_i.long().cpu()).unique() if got_i.shape == want_i.shape \
+                        else torch.tensor([])
+                    one_d = got_i.ndim == 1 or (got_i.ndim == 2 and got_i.shape[0] == 1)
+                    note_1d = (f" On this 1-D RoPE model a constant offset ({int(offset[0]):+d}) changes no output "
+                               "(rotary attention sees only differences), which is why the other clauses pass; pass "
+                               "the positions the model computes all the same (an offset does change absolute "
+                               "position tables, caches and longer prompts)") if one_d and offset.numel() == 1 else ""
                     raise _violate(key, f"position ids of sample {i} at its real tokens (first {first}) differ from "
                                    f"the model's own for the unpadded sample (first {ref_first}): positions dropped "
                                    "(M-RoPE falls back to 1-D positions without the image grid), counted from the "
-                                   "padded start, from 0 where the model counts from 1, or not passed at all")
+                                   "padded start, from 0 where the model counts from 1, or not passed at all."
+                                   + note_1d)
                 seen.add("positions")
             if hidden is not None:
                 _compare(key, f"the last hidden state of sample {i} at its real positions", hidden[i, r],

@@ -87,9 +87,32 @@ def check_shapes(subject: ContractSubject, examples: int) -> dict[str, Any]:
 # --------------------------------------------------------------------------- clause 2
 
 
+def _zero_vision_tables(adapter) -> list[str]:
+    """Parameters outside the language model, neither biases nor norms, that are zero
+    everywhere in the tiny preset: a CLS token, a position table or a gate the model's own
+    ``_init_weights`` zero-initialises. In a random tiny model they make the image grid or a
+    branch invisible, so the clauses cannot see whether the adapter feeds them."""
+    from wamcore.contract.clauses.reference import language_model
+
+    try:
+        _, lm = language_model(adapter)
+    except Exception:  # a backbone the suite cannot take apart: nothing to say here
+        return []
+    inside = {id(p) for p in lm.parameters()}
+    return [n for n, p in adapter.backbone.named_parameters()
+            if id(p) not in inside and p.is_floating_point() and p.numel() > 1 and "norm" not in n
+            and not n.endswith("bias") and not bool(p.detach().ne(0).any())]
+
+
 def check_query_influence(subject: ContractSubject, examples: int) -> dict[str, Any]:
     adapter = subject.build()
     changes: list[float] = []
+    zero = _zero_vision_tables(adapter)
+    if zero:
+        raise _violate("query_influence", f"the tiny preset's {zero[0]!r} is zero everywhere"
+                       f"{f' (and {len(zero) - 1} more)' if len(zero) > 1 else ''}: a CLS token, position table or "
+                       "gate zero-initialised by the model's own _init_weights hides what it carries (the image "
+                       "grid, a branch) from every clause; re-draw it from the seed in the tiny preset")
 
     @_settings(examples)
     @given(recipe=batch_recipes(adapter.supported_views), other_text=st.sampled_from(
