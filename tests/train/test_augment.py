@@ -71,3 +71,46 @@ def test_a_shift_the_images_cannot_take_is_an_error_naming_the_field(synthetic_d
         Stage2Runner().build(run, run.stage2)
     with pytest.raises(ValueError, match="color_jitter"):
         AugmentSpec(color_jitter=1.5)
+
+
+def test_color_jitter_scales_every_view_and_the_future_alike(synthetic_dataset, run_factory, tmp_path):
+    from wamcore.data.windows import collate
+    from wamcore.policy.model import Stage2Batch
+
+    run = run_factory(synthetic_dataset, tmp_path)
+    runner = Stage2Runner()
+    runner.build(run, run.stage2)
+    ds, _ = runner.datasets(run)
+    s2 = Stage2Batch.from_collated(collate([ds[0], ds[5]]))
+    u = torch.tensor([[0.9, 0.1], [0.2, 0.75]])
+    out = augment_batch(s2, AugmentSpec(color_jitter=0.3), torch.zeros(2, 2), u)
+    factors = 1.0 + 0.3 * (2.0 * u - 1.0)  # brightness 1.24 / 0.82, contrast 0.76 / 1.15
+    for view, x in s2.obs.images.items():
+        assert torch.equal(out.obs.images[view], jitter_images(x, factors))
+        assert not torch.equal(out.obs.images[view], x)
+    assert torch.equal(out.future_image, jitter_images(s2.future_image, factors))
+    assert not torch.equal(out.future_image, s2.future_image)
+
+
+def test_color_jitter_alone_changes_training(synthetic_dataset, run_factory, tmp_path):
+    from wamcore.train.loop import train
+
+    plain = train(run_factory(synthetic_dataset, tmp_path / "a"), Stage2Runner(), progress=False).last_metrics
+    jittered = train(run_factory(synthetic_dataset, tmp_path / "b", stage2={"augment": {"color_jitter": 0.5}}),
+                     Stage2Runner(), progress=False).last_metrics
+    assert jittered["loss"] != plain["loss"]
+
+
+@pytest.mark.parametrize("augment", [{"color_jitter": 0.2}, {"random_shift": 2}])
+def test_stage1_augment_is_an_error_naming_the_field(augment, synthetic_dataset, run_factory, tmp_path):
+    # stage 1 trains on frozen features and never reads it: accepting it would be a silent no-op
+    from wamcore.errors import WamcoreError
+    from wamcore.train.config import with_overrides
+
+    with pytest.raises(ValueError, match=r"stage1\.augment"):
+        run_factory(synthetic_dataset, tmp_path, stage1={"augment": augment})
+    base = run_factory(synthetic_dataset, tmp_path).model_dump(mode="json")
+    key, value = next(iter(augment.items()))
+    with pytest.raises(WamcoreError, match=r"stage1\.augment"):  # --set's error
+        with_overrides(base, [f"stage1.augment.{key}={value}"])
+    with_overrides(base, [f"stage2.augment.{key}={value}"])  # where it belongs

@@ -125,3 +125,34 @@ def test_low_precision_averages_resume_from_their_fp32_side_file(tmp_path):
     rounded = WeightAverage({"h": half, "f": full}, 0.5, warmup=False)
     rounded.load(tmp_path / "ema.safetensors")
     assert not torch.equal(rounded.average["h"], avg.average["h"])  # bf16 alone loses the average's digits
+
+
+def test_eval_serve_record_and_the_recipe_load_the_average_by_default(synthetic_dataset, run_factory, tmp_path):
+    """load_policy (the recipe's evaluation) and resolve_policy (--policy of eval, serve, record)
+    take the moving average unless told otherwise."""
+    from wamcore.eval.policies import resolve_policy
+    from wamcore.export.loader import load_policy
+
+    ckpt = train(run_factory(synthetic_dataset, tmp_path, stage2={"ema": {"decay": 0.5}}), Stage2Runner(),
+                 progress=False).final_checkpoint
+    c = open_checkpoint(ckpt)
+    ema_sd, raw_sd = c.weights("ema"), c.weights("raw")
+    for loaded in (load_policy(ckpt), resolve_policy(str(ckpt))):
+        sd = loaded.policy.state_dict()
+        assert all(torch.equal(v, ema_sd[k]) for k, v in sd.items())
+        assert any(not torch.equal(v, raw_sd[k]) for k, v in sd.items())
+    sd = load_policy(ckpt, weights="raw").policy.state_dict()
+    assert all(torch.equal(v, raw_sd[k]) for k, v in sd.items())
+
+
+def test_stage1_ema_is_an_error_naming_the_field(synthetic_dataset, run_factory, tmp_path):
+    # stage 2 starts from stage 1's raw weights: an average there would be kept for nothing
+    from wamcore.errors import WamcoreError
+    from wamcore.train.config import with_overrides
+
+    with pytest.raises(ValidationError, match=r"stage1\.ema\.decay"):
+        run_factory(synthetic_dataset, tmp_path, stage1={"ema": {"decay": 0.99}})
+    base = run_factory(synthetic_dataset, tmp_path).model_dump(mode="json")
+    with pytest.raises(WamcoreError, match=r"stage1\.ema\.decay"):  # --set's error
+        with_overrides(base, ["stage1.ema.decay=0.99"])
+    assert with_overrides(base, ["stage2.ema.decay=0.99"]).stage2.ema.enabled

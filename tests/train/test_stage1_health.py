@@ -114,3 +114,76 @@ def test_stage2_writes_its_health_report_and_the_command_reproduces_it(synthetic
     assert again["kind"] == "stage2"
     assert again["mapper_r2"] == pytest.approx(report["mapper_r2"], rel=1e-5, abs=1e-6)
     assert again["subgoal_error"]["predicted"] == pytest.approx(report["subgoal_error"]["predicted"], rel=1e-5)
+
+
+def test_the_reports_are_of_the_held_out_episodes(synthetic_dataset, run_factory, tmp_path):
+    """Both stages' reports come from the held-out split (the last data.val_episodes episodes),
+    never from the training episodes; checkpoint_health splits as asked."""
+    from wamcore.train.stages import Stage2Runner
+
+    run = _run(run_factory, synthetic_dataset, tmp_path, world=COLLAPSE, val_episodes=1,
+               health={"allow_collapsed_latent": True})
+    runner = Stage1Runner()
+    result = train(run, runner, progress=False)
+    held_out = len(runner.datasets(run)[1])
+    r1 = json.loads((tmp_path / "stage1" / "stage1_health.json").read_text())
+    assert r1["episodes"] == [2] and r1["pairs"] == held_out  # the synthetic dataset has episodes 0, 1, 2
+    assert checkpoint_health(result.final_checkpoint)["episodes"] == [2]
+
+    run2 = run_factory(synthetic_dataset, tmp_path, val_episodes=1)
+    s2 = Stage2Runner()
+    ckpt2 = train(run2, s2, progress=False).final_checkpoint
+    r2 = json.loads((tmp_path / "stage2" / "stage2_health.json").read_text())
+    val = s2.datasets(run2)[1]
+    valid = sum(bool(val[i]["future_valid"]) for i in range(len(val)))
+    assert r2["episodes"] == [2] and r2["pairs"] == valid
+    assert checkpoint_health(ckpt2, val_episodes=2)["episodes"] == [1, 2]
+
+
+def test_a_report_that_cannot_be_computed_warns_until_the_verdict(synthetic_dataset, run_factory, tmp_path, caplog):
+    """One held-out pair is too few for the shuffled-z comparison: the intermediate checkpoint
+    warns and training goes on; the end of stage 1, where the verdict is given, is the error
+    (and again on resuming the finished run). Stage 2 never stops on its report."""
+    from wamcore.train.loop import checkpoints
+    from wamcore.train.stages import Stage2Runner
+
+    run = _run(run_factory, synthetic_dataset, tmp_path, val_episodes=1, health={"max_pairs": 1})
+    with caplog.at_level(logging.WARNING), pytest.raises(HealthError, match="stage1.health.check: false"):
+        train(run, Stage1Runner(), progress=False)
+    assert [c.name for c in checkpoints(tmp_path / "stage1")] == ["step-00000002", "step-00000004"]
+    warned = [r.getMessage() for r in caplog.records if "health report cannot be computed" in r.getMessage()]
+    assert len(warned) == 1 and "step 2" in warned[0] and "at least 2 held-out pairs" in warned[0]
+    with pytest.raises(HealthError, match="step 4"):
+        train(run, Stage1Runner(), progress=False)
+
+    run2 = run_factory(synthetic_dataset, tmp_path, val_episodes=1, stage2={"health": {"max_pairs": 1}})
+    assert train(run2, Stage2Runner(), progress=False).final_checkpoint.name == "step-00000004"
+    assert not (tmp_path / "stage2" / "stage2_health.json").exists()
+
+
+def test_stage2_health_is_of_the_weights_that_are_deployed(synthetic_dataset, run_factory, tmp_path, capsys):
+    """With a moving average, evaluation, export and serving load it (weights auto): the report
+    written in training is of it and says so; `wamcore learn health --weights` picks either."""
+    from wamcore.cli.main import main
+    from wamcore.train.checkpoint import CheckpointError
+    from wamcore.train.stages import Stage2Runner
+
+    run = run_factory(synthetic_dataset, tmp_path, val_episodes=1, stage2={"ema": {"decay": 0.5}})
+    ckpt = train(run, Stage2Runner(), progress=False).final_checkpoint
+    report = json.loads((tmp_path / "stage2" / "stage2_health.json").read_text())
+    assert report["weights"] == "ema"
+    ema, raw = checkpoint_health(ckpt), checkpoint_health(ckpt, weights="raw")
+    assert ema["weights"] == "ema" and raw["weights"] == "raw"
+    for key in ("mapper_r2", "mapper_mse"):
+        assert report[key] == pytest.approx(ema[key], rel=1e-5, abs=1e-7)
+        assert raw[key] != pytest.approx(ema[key], rel=1e-6, abs=0)  # the two really differ
+    out = tmp_path / "raw.json"
+    assert main(["learn", "health", str(ckpt), "--weights", "raw", "--json-out", str(out)]) == 0
+    assert json.loads(out.read_text())["mapper_mse"] == pytest.approx(raw["mapper_mse"], rel=1e-6)
+    capsys.readouterr()
+    # without an average: raw, and asking for one is an error naming the file
+    plain = train(run_factory(synthetic_dataset, tmp_path / "b", val_episodes=1), Stage2Runner(),
+                  progress=False).final_checkpoint
+    assert json.loads((tmp_path / "b" / "stage2" / "stage2_health.json").read_text())["weights"] == "raw"
+    with pytest.raises(CheckpointError, match="ema.safetensors: missing"):
+        checkpoint_health(plain, weights="ema")

@@ -77,7 +77,36 @@ def test_a_resumed_run_continues_the_same_tracker_run(synthetic_dataset, run_fac
     runs = offline_runs(run_dir)
     assert len({r["id"] for r in runs}) == 1
     assert runs[-1]["summary"]["eval_summary"] == {"checkpoint_step": 4, **summary}
-    assert any(h.get("eval/pooled/successes") == 1 and h["_step"] == 4 for h in runs[-1]["history"])
+    # after the run's last step (W&B drops a row below it), against the checkpoint's step
+    assert any(h.get("eval/pooled/successes") == 1 and h["eval/checkpoint_step"] == 4 and h["_step"] >= 4
+               for h in runs[-1]["history"])
+
+
+def test_a_curve_evaluated_last_checkpoint_first_is_logged_in_step_order(synthetic_dataset, run_factory, tmp_path,
+                                                                       monkeypatch):
+    """The recipe evaluates the last checkpoint first; W&B keeps no row logged below a run's last
+    step, so every point is logged after the training steps, in checkpoint order, each with its
+    checkpoint's step as its x-axis (TensorBoard takes them at that step)."""
+    from wamcore.train.tracking import log_eval_summaries
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    run = run_factory(synthetic_dataset, tmp_path, stage1={**TRACKED, "keep_checkpoints": 2})
+    train(run, Stage1Runner(), progress=False)
+    run_dir = tmp_path / "stage1"
+    two, four = checkpoints(run_dir)
+
+    def summary(rate):
+        return {"suites": [{"suite": "libero_object", "episodes": 4, "successes": int(4 * rate), "errors": 0,
+                            "success_rate": rate}], "pooled": {"episodes": 4, "successes": int(4 * rate),
+                                                               "errors": 0, "success_rate": rate}}
+
+    assert log_eval_summaries([(four, summary(0.75)), (two, summary(0.25))])  # as the recipe evaluates
+    rows = [h for r in offline_runs(run_dir) for h in r["history"] if "eval/pooled/success_rate" in h]
+    assert [(h["eval/checkpoint_step"], h["eval/pooled/success_rate"]) for h in rows] == [(2, 0.25), (4, 0.75)]
+    steps = [h["_step"] for h in rows]
+    assert steps == sorted(steps) and steps[0] > 4 and len(set(steps)) == 2  # after training's step 4
+    _, rate = _tb_scalars(run_dir / "tensorboard" / "eval", "eval/pooled/success_rate")
+    assert sorted(rate) == [(2, 0.25), (4, 0.75)]
 
 
 def test_stage2_logs_the_stage1_health_report_of_the_run_it_starts_from(synthetic_dataset, run_factory, tmp_path):

@@ -40,7 +40,8 @@ def register(sub) -> None:
     c.add_argument("--tol", type=float, default=None, help="coincidence distance in metres (default 0.01)")
     c.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"])
     c.set_defaults(func=check)
-    o = own.add_parser("open-loop", help="open-loop action error of a policy on recorded frames (ladder rung 3)")
+    o = own.add_parser("open-loop", help="open-loop action error of a policy on recorded frames (ladder rung 3; "
+                                         "chunk ensembling off)")
     o.add_argument("policy", help="a stage-2 checkpoint folder or a deploy export")
     o.add_argument("--dataset", required=True, help="a recording (wamcore record / learn run)")
     o.add_argument("--episodes", default="all",
@@ -59,6 +60,9 @@ def register(sub) -> None:
     h.add_argument("--dataset", default=None, help="the recording (default: the one the checkpoint was trained on)")
     h.add_argument("--val-episodes", type=int, default=None,
                    help="held-out episodes, the last ones (default: data.val_episodes of the training run)")
+    h.add_argument("--weights", default="auto", choices=["auto", "raw", "ema"],
+                   help="auto (default): the moving average where the run kept one, as eval, export and serve "
+                        "load it; raw: the trained weights; ema: the average or an error")
     h.add_argument("--json-out", help="write the report here (atomically) as well as to stdout")
     h.set_defaults(func=health)
     x = own.add_parser("index", help="generate INDEX.md and INDEX.json of a results folder (one row per evaluation)")
@@ -179,9 +183,15 @@ def open_loop(args) -> int:
     from wamcore.io import atomic_write_json
     from wamcore.export.loader import load_policy
 
+    import sys
+
     ds = LeRobotDataset(args.dataset)
     episodes = _episodes(args.episodes, ds.num_episodes, args.val_episodes)
-    policy = load_policy(args.policy, seed=args.seed)
+    # ensembling off: a chunk blended with the previous call's would make each frame's error
+    # depend on --every and on the order of the calls
+    policy = load_policy(args.policy, seed=args.seed, inference={"chunk_ensemble": 0.0})
+    print("open-loop: chunk ensembling off (inference.chunk_ensemble = 0): each frame's chunk is the "
+          "policy's answer to that frame alone", file=sys.stderr)
     obs = policy.observation
     result = open_loop_error(policy, ds, episodes, mean_action=policy.normalizer.stats[obs.action_key].mean,
                              actions=args.actions, every=args.every, views=obs.views,
@@ -202,7 +212,7 @@ def health(args) -> int:
     from wamcore.train.stages import checkpoint_health
 
     try:
-        report = checkpoint_health(args.checkpoint, args.dataset, args.val_episodes)
+        report = checkpoint_health(args.checkpoint, args.dataset, args.val_episodes, weights=args.weights)
     except WamcoreError:
         raise
     except (ValueError, OSError) as exc:

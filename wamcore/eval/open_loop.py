@@ -31,13 +31,24 @@ def open_loop_error(policy: Any, dataset: Any, episodes: Sequence[int], *, mean_
 
     ``mean_action`` (7,) is the baseline's constant prediction (the training set's mean action).
     Returns per-dimension mean squared errors of the policy and the baseline in the env's action
-    space, their ratio per group, and the gripper sign agreement of both."""
+    space, their ratio per group, and the gripper sign agreement of both.
+
+    Each frame's chunk must be the policy's answer to that frame alone: a policy that blends
+    chunks across calls (``inference.chunk_ensemble`` > 0 in its metadata) is an error, since
+    its errors would depend on ``every`` and on the order of the calls."""
     from wamcore.data.windows import LIBERO_VIEWS
 
     views = dict(views or LIBERO_VIEWS)
     mean_action = np.asarray(mean_action, dtype=np.float32).reshape(-1)
     if actions < 1 or every < 1:
         raise ValueError(f"actions={actions}, every={every}: both must be >= 1")
+    meta = policy.metadata() if hasattr(policy, "metadata") else {}
+    inference = meta.get("inference") if isinstance(meta, dict) else None
+    if inference and inference.get("chunk_ensemble"):
+        raise ValueError(f"open-loop error: the policy blends each chunk with the episode's previous one "
+                         f"(inference.chunk_ensemble={inference['chunk_ensemble']}), so its errors would depend "
+                         "on `every` and the call order; load it with chunk_ensemble 0 "
+                         "(load_policy(..., inference={'chunk_ensemble': 0.0}), as wamcore learn open-loop does)")
     acts_all = dataset.column(action_key).astype(np.float32)
     states_all = dataset.column(state_key).astype(np.float32)
     if mean_action.shape != acts_all.shape[1:]:
@@ -94,4 +105,5 @@ def open_loop_error(policy: Any, dataset: Any, episodes: Sequence[int], *, mean_
         "ratio": {g: ratio(idx) for g, idx in {**ACTION_GROUPS, "all": list(range(d))}.items()},
         "gripper_sign_agreement": {"policy": grip_pol / grip_n, "mean_action": grip_base / grip_n},
         "mse_policy_per_episode": {str(ep): round(float(np.mean(v)), 6) for ep, v in per_episode.items()},
+        **({"inference": dict(inference)} if inference else {}),
     }

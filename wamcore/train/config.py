@@ -57,15 +57,21 @@ class HealthSpec(StrictModel):
     probe_pairs: PositiveInt = 2048
     #: stage 1 ends with an error (CollapsedLatentError) when fewer dims are active ...
     min_active_dims: int = Field(default=2, ge=0)
-    #: ... or the decoder's future error with the true z exceeds this times the shuffled-z error
-    max_true_over_shuffled: PositiveFloat = 0.95
+    #: ... or the decoder's future error with the true z exceeds this times its error with the z
+    #: of another held-out episode ...
+    max_true_over_shuffled: PositiveFloat = 0.8
+    #: ... or with the z of a distant frame (>= 4 Delta) of the same episode (a z that only says
+    #: which episode or layout a frame is from ties this one) ...
+    max_true_over_shuffled_same_episode: PositiveFloat = 0.8
+    #: ... or a linear probe from z explains less than this R² of the held-out translation actions
+    min_probe_r2: float = Field(default=0.3, le=1.0)
     #: keep a stage-1 run whose latent is unused (saved with the run)
     allow_collapsed_latent: bool = False
 
 
 class AugmentSpec(StrictModel):
     """Stage-2 image augmentation, at training time only (inference never sees it). Stage 1
-    trains on cached frozen features, so it has none."""
+    trains on cached frozen features, so it has none: ``stage1.augment`` is an error."""
 
     #: random shift (DrQ): pad every view by this many pixels (edge replicated) and crop back
     #: at a random offset per sample; the main view's future frame gets the same offset
@@ -99,7 +105,7 @@ class SamplingSpec(StrictModel):
 class EmaSpec(StrictModel):
     """An exponential moving average of the trainable weights, saved in every checkpoint
     (``ema.safetensors``) and used by evaluation, serving and export where the checkpoint has
-    one (their ``weights`` option: ``auto``, ``raw`` or ``ema``)."""
+    one (their ``weights`` option: ``auto``, ``raw`` or ``ema``). Stage 2 only: ``stage1.ema`` is an error."""
 
     #: None: off; else the per-step decay, in (0, 1) (0.999: an average over about 1,000 steps)
     decay: float | None = Field(default=None, gt=0.0, lt=1.0)
@@ -174,6 +180,14 @@ class RunConfig(StrictModel):
     def _some_stage(self) -> "RunConfig":
         if self.stage1 is None and self.stage2 is None:
             raise ValueError("give at least one of stage1 and stage2")
+        # TrainSpec is shared, but stage 1 reads neither (it trains on frozen features and
+        # stage 2 loads its raw weights): accepting them would be a silent no-op
+        if self.stage1 is not None and self.stage1.augment.enabled:
+            raise ValueError(f"stage1.augment={self.stage1.augment.model_dump()}: stage 1 has no image augmentation "
+                             "(it trains on frozen DINOv3 features); remove it, or set stage2.augment")
+        if self.stage1 is not None and self.stage1.ema.enabled:
+            raise ValueError(f"stage1.ema.decay={self.stage1.ema.decay}: stage 1 keeps no moving average (stage 2 "
+                             "starts from its raw weights); remove stage1.ema, or set stage2.ema.decay")
         return self
 
     def stage(self, name: Literal["stage1", "stage2"]) -> TrainSpec:

@@ -161,7 +161,8 @@ def _truncate_metrics(path: Path, upto_step: int) -> None:
 RESUME_FREE = {"train.log_every", "train.checkpoint_every", "train.keep_checkpoints", "train.allow_config_change",
                "data.num_workers", "data.frame_cache"}  # none of these changes what is trained
 RESUME_FREE |= {f"train.health.{k}" for k in ("check", "max_pairs", "probe_pairs", "min_active_dims",
-                                              "max_true_over_shuffled", "allow_collapsed_latent")}
+                                              "max_true_over_shuffled", "max_true_over_shuffled_same_episode",
+                                              "min_probe_r2", "allow_collapsed_latent")}
 RESUME_FREE |= RESUME_FREE_FIELDS  # experiment tracking (wamcore.train.tracking)
 
 
@@ -359,7 +360,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
             collapsed = None
             if info.is_main:
                 _save(configs, runner, model, opt, index_names, done, run_dir, spec, masters, ema)
-                collapsed = _health(runner, model, done, run_dir, spec)
+                collapsed = _health(runner, model, done, run_dir, spec, ema)
             D.barrier(info)
             if collapsed is not None:
                 bar.close()
@@ -371,7 +372,7 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
     tracker.close(start + done_here)
     if done_here == 0 and start == spec.steps and info.is_main:
         # a finished run resumed: its verdict stands again (a collapsed stage 1 is not passed on)
-        collapsed = _health(runner, model, start, run_dir, spec)
+        collapsed = _health(runner, model, start, run_dir, spec, ema)
         if collapsed is not None:
             D.shutdown(info)
             raise collapsed
@@ -382,21 +383,43 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
     return TrainResult(run_dir, final[-1] if final else run_dir, last, model)
 
 
-def _health(runner: StageRunner, model: nn.Module, step: int, run_dir: Path, spec: TrainSpec) -> Exception | None:
+def _health(runner: StageRunner, model: nn.Module, step: int, run_dir: Path, spec: TrainSpec,
+            ema: WeightAverage | None = None) -> Exception | None:
     """Write the stage's health report of this checkpoint (``<kind>_health.json``, and a line in
-    ``<kind>_health.jsonl``) and print it; returns the error that ends a collapsed stage 1."""
+    ``<kind>_health.jsonl``) and print it; returns the error that ends a collapsed stage 1.
+
+    The report is of the weights that evaluation, export and serving take by default (the
+    moving average where the run keeps one: ``weights: auto``), and says which. A report that
+    cannot be computed (too few held-out pairs) is a warning at an intermediate checkpoint;
+    only at the end of stage 1, where the verdict is given, is it an error."""
+    from contextlib import nullcontext
+
+    from wamcore.world.health import HealthError
+
     report_fn = getattr(runner, "health", None)
     if report_fn is None:
         return None
     was_training = model.training
     model.eval()
     try:
-        result = report_fn(model, step, spec)
+        with ema.swapped_in() if ema is not None else nullcontext():
+            result = report_fn(model, step, spec)
+    except HealthError as exc:
+        where = f"{run_dir} step {step}: the {runner.kind} health report cannot be computed: {exc}"
+        if step == spec.steps and runner.kind == "stage1":
+            return HealthError(f"{where}; stage 1 ends with a verdict on its latent, so give it more held-out "
+                               f"pairs (data.val_episodes, stage1.health.max_pairs) or set "
+                               f"stage1.health.check: false")
+        logger.warning("%s (no report for this checkpoint)", where)
+        return None
     finally:
         model.train(was_training)
     if result is None:
         return None
     report, line, error = result
+    report["weights"] = "ema" if ema is not None else "raw"
+    if ema is not None:
+        line += " (ema weights)"
     atomic_write_json(run_dir / f"{runner.kind}_health.json", report)
     _truncate_metrics(run_dir / f"{runner.kind}_health.jsonl", step - 1)
     append_jsonl(run_dir / f"{runner.kind}_health.jsonl", report)

@@ -94,8 +94,12 @@ class _TensorBoard:
 
 
 class _WandB:
-    def __init__(self, spec, folder: Path, run_id: str | None, name: str, config: dict):
+    def __init__(self, spec, folder: Path, run_id: str | None, name: str, config: dict, last_step: int = 0,
+                 state_path: Path | None = None):
         wandb = _require("wandb", "wandb")
+        #: the highest step this run has logged (kept in tracking.json): W&B drops a row logged
+        #: below it, online and offline, with a warning that silent=True hides
+        self.last_step, self.state_path = int(last_step), state_path
         folder.mkdir(parents=True, exist_ok=True)
         t = spec.tracker
         self.run = wandb.init(project=t.project, name=name, tags=list(t.tags), mode=t.mode, dir=str(folder),
@@ -108,12 +112,26 @@ class _WandB:
 
     def log(self, values: dict[str, float], step: int) -> None:
         self.run.log(values, step=step)
+        self.last_step = max(self.last_step, int(step))
+
+    def log_eval(self, values: dict[str, float], step: int, name: str) -> None:
+        """An eval of the checkpoint of ``step``, plotted against ``<name>/checkpoint_step``: the run
+        has logged training steps up to its end already, so the row goes after the last one."""
+        x = f"{name}/checkpoint_step"
+        self.run.define_metric(x)
+        self.run.define_metric(f"{name}/*", step_metric=x)
+        at = max(int(step), self.last_step + 1)
+        self.run.log({**values, x: float(step)}, step=at)
+        self.last_step = at
 
     def document(self, name: str, obj: Any, step: int) -> None:
         self.run.summary[name] = obj
 
     def close(self) -> None:
         self.run.finish()
+        if self.state_path is not None and self.state_path.is_file():
+            state = json.loads(self.state_path.read_text())
+            atomic_write_json(self.state_path, {**state, "wandb_step": self.last_step})
 
 
 class Tracker:
@@ -130,6 +148,15 @@ class Tracker:
                   and not isinstance(v, bool)}
         for b in self.backends:
             b.log(values, step)
+
+    def log_eval(self, values: dict[str, float], step: int, name: str = "eval") -> None:
+        """Eval numbers of the checkpoint of ``step`` (a backend that cannot log below its last step
+        puts them after it, against their own ``<name>/checkpoint_step`` axis)."""
+        for b in self.backends:
+            if hasattr(b, "log_eval"):
+                b.log_eval(values, step, name)
+            else:
+                b.log(values, step)
 
     def document(self, name: str, obj: Any, step: int = 0) -> None:
         """A report (config, contract, health, eval summary) as text, with its numbers as scalars."""
@@ -163,7 +190,8 @@ def _open(spec, run_dir: Path, kind: str, start_step: int, config: dict, purge: 
     if "tensorboard" in spec.log:
         backends.append(_TensorBoard(folder / "tensorboard" / ("" if purge else "eval"), start_step if purge else 0))
     if "wandb" in spec.log:
-        wb = _WandB(spec, folder, state.get("wandb_run_id"), name, config)
+        wb = _WandB(spec, folder, state.get("wandb_run_id"), name, config,
+                    last_step=state.get("wandb_step", 0), state_path=state_path)
         backends.append(wb)
         state["wandb_run_id"] = wb.id
     atomic_write_json(state_path, {**state, "name": name, "log": list(spec.log), "dir": str(folder),
@@ -210,11 +238,26 @@ def log_eval_summary(checkpoint: str | Path, summary: dict, name: str = "eval") 
         step = 0
     spec = TrainSpec.model_validate({"output_dir": str(run_dir), "log": state["log"], "tracker": state["tracker"]})
     tracker = Tracker(_open(spec, run_dir, "eval", step, {}, purge=False))
-    tracker.log(eval_numbers(summary, name), step)
+    tracker.log_eval(eval_numbers(summary, name), step, name)
     tracker.document(f"{name}_summary", {"checkpoint_step": step, **summary}, step)  # the latest evaluated
     tracker.close(step)
     return True
 
 
-__all__ = ["HEALTH_FILE", "RESUME_FREE_FIELDS", "STATE_FILE", "Tracker", "eval_numbers", "log_eval_summary",
-           "open_tracker"]
+def log_eval_summaries(points: list[tuple[str | Path, dict]], name: str = "eval") -> bool:
+    """:func:`log_eval_summary` of each (checkpoint, summary), in the order of the checkpoints'
+    steps whatever order they were evaluated in (a curve's points then read left to right)."""
+    def step(point) -> int:
+        try:
+            return int(Path(point[0]).name.split("-")[1])
+        except (IndexError, ValueError):
+            return 0
+
+    logged = False
+    for checkpoint, summary in sorted(points, key=step):
+        logged = log_eval_summary(checkpoint, summary, name) or logged
+    return logged
+
+
+__all__ = ["HEALTH_FILE", "RESUME_FREE_FIELDS", "STATE_FILE", "Tracker", "eval_numbers", "log_eval_summaries",
+           "log_eval_summary", "open_tracker"]

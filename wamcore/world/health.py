@@ -36,23 +36,34 @@ class CollapsedLatentError(WamcoreError, RuntimeError):
     """Stage 1 ended with a latent the decoder does not use; the message names the numbers."""
 
 
-def shuffled_partner(episodes: Sequence[int], frames: Sequence[int], min_gap: int, seed: int = 0) -> torch.Tensor:
+def shuffled_partner(episodes: Sequence[int], frames: Sequence[int], min_gap: int, seed: int = 0,
+                     same_episode: bool = False) -> torch.Tensor:
     """For each sample, the index of another sample to take z from: one of a different episode
-    when there are several, else a frame at least ``min_gap`` away. Deterministic in ``seed``."""
+    when there are several, else a frame at least ``min_gap`` away. ``same_episode``: always a
+    frame of the sample's own episode at least ``min_gap`` away (the farthest one where none
+    is; -1 for a sample alone in its episode), so a z that says only which episode (or layout)
+    a frame comes from gains nothing over it. Deterministic in ``seed``."""
     ep = torch.as_tensor(list(episodes))
     fr = torch.as_tensor(list(frames))
     n = len(ep)
     if n < 2:
         raise HealthError(f"a shuffled-z comparison needs at least 2 held-out pairs, got {n}")
-    several = len(set(ep.tolist())) > 1
+    several = len(set(ep.tolist())) > 1 and not same_episode
     gen = torch.Generator().manual_seed(seed)
     out = torch.empty(n, dtype=torch.long)
     for i in range(n):
-        ok = (ep != ep[i]) if several else ((fr - fr[i]).abs() >= min_gap)
+        mine = (ep == ep[i]) if same_episode else torch.ones(n, dtype=torch.bool)
+        if same_episode and int(mine.sum()) < 2:
+            out[i] = -1
+            continue
+        ok = (ep != ep[i]) if several else (((fr - fr[i]).abs() >= min_gap) & mine)
         cand = ok.nonzero().flatten()
-        if len(cand) == 0:  # a short single episode: the farthest frame
-            cand = (fr - fr[i]).abs().argmax().view(1)
+        if len(cand) == 0:  # a short episode: its farthest frame
+            cand = torch.where(mine, (fr - fr[i]).abs(), -1).argmax().view(1)
         out[i] = cand[torch.randint(len(cand), (1,), generator=gen)]
+    if same_episode and bool((out < 0).all()):
+        raise HealthError("a same-episode shuffled-z comparison needs 2 held-out pairs of one episode; every "
+                          f"episode has 1 ({n} pairs of {n} episodes)")
     return out
 
 
@@ -111,11 +122,14 @@ def probe_r2(z_train: torch.Tensor, actions_train: torch.Tensor, z_val: torch.Te
 def stage1_report(*, mu: torch.Tensor, logvar: torch.Tensor, h_t: torch.Tensor, h_future: torch.Tensor,
                   decode: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], partner: torch.Tensor,
                   probe: dict[str, float] | None, state: dict[str, float] | None,
-                  step: int, episodes: Sequence[int]) -> dict[str, Any]:
+                  step: int, episodes: Sequence[int], partner_same_episode: torch.Tensor | None = None,
+                  frames: Sequence[int] | None = None) -> dict[str, Any]:
     """The stage-1 health report of held-out pairs.
 
     ``mu``/``logvar``: the teacher's posterior (N, d_z); ``decode(h_t, z)``: the world decoder;
-    ``partner``: the index of the sample each shuffled z comes from (``shuffled_partner``)."""
+    ``partner``: the index of the sample each shuffled z comes from (``shuffled_partner``);
+    ``partner_same_episode``: the same from a distant frame of the sample's own episode
+    (``shuffled_partner(..., same_episode=True)``), the comparison the verdict rests on."""
     n, d = mu.shape
     kl_dim = (0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar)).mean(0)
     mean_var = mu.var(0, unbiased=False)
@@ -123,6 +137,10 @@ def stage1_report(*, mu: torch.Tensor, logvar: torch.Tensor, h_t: torch.Tensor, 
     with torch.no_grad():
         preds = {"true_z": decode(h_t, mu), "zero_z": decode(h_t, torch.zeros_like(mu)),
                  "shuffled_z": decode(h_t, mu[partner]), "copy_current": h_t}
+        if partner_same_episode is not None:  # over the samples that have a partner in their episode
+            same = partner_same_episode >= 0
+            same_true = decode(h_t[same], mu[same])
+            same_shuffled = decode(h_t[same], mu[partner_same_episode[same]])
     copy_tok = (h_future.float() - h_t.float()).pow(2).mean(-1)  # (N, tokens)
     changed = copy_tok > copy_tok.median()  # where copying the current frame is wrong the most
     future = {k: _mse(p, h_future) for k, p in preds.items()}
@@ -153,6 +171,20 @@ def stage1_report(*, mu: torch.Tensor, logvar: torch.Tensor, h_t: torch.Tensor, 
             "changed_true_over_copy": ratio(future_changed["true_z"], future_changed["copy_current"]),
         },
     }
+    if partner_same_episode is not None:
+        q = report["ratios"]
+        hf, ch = h_future[same], changed[same]
+        true_err, true_ch = _mse(same_true, hf), _mse(same_true, hf, ch)
+        report["future_error"]["shuffled_z_same_episode"] = _mse(same_shuffled, hf)
+        report["future_error_changed_tokens"]["shuffled_z_same_episode"] = _mse(same_shuffled, hf, ch)
+        q["true_over_shuffled_same_episode"] = ratio(true_err, report["future_error"]["shuffled_z_same_episode"])
+        q["changed_true_over_shuffled_same_episode"] = ratio(
+            true_ch, report["future_error_changed_tokens"]["shuffled_z_same_episode"])
+        report["same_episode_pairs"] = int(same.sum())
+        if frames is not None:  # how far apart the same-episode partners are, in frames
+            fr = torch.as_tensor(list(frames))[same]
+            report["same_episode_frames_apart"] = float((fr - torch.as_tensor(list(frames))[
+                partner_same_episode[same]]).abs().float().mean())
     if probe is not None:
         report["probe_r2"] = probe
     if state is not None:
@@ -165,7 +197,10 @@ def stage1_line(r: dict[str, Any]) -> str:
     q = r["ratios"]
     parts = [f"stage-1 health @ step {r['step']}: active dims {r['active_dims']}/{r['latent_dim']}",
              f"KL {r['kl_total']:.2f} nats",
-             f"future MSE true/shuffled z {q['true_over_shuffled']:.2f}, true/copy-current {q['true_over_copy']:.2f}"
+             f"future MSE true/shuffled z {q['true_over_shuffled']:.2f}"
+             + (f", same episode {q['true_over_shuffled_same_episode']:.2f}"
+                if "true_over_shuffled_same_episode" in q else "")
+             + f", true/copy-current {q['true_over_copy']:.2f}"
              f" (changed tokens {q['changed_true_over_shuffled']:.2f} / {q['changed_true_over_copy']:.2f})"]
     if "probe_r2" in r:
         parts.append("probe R² " + " ".join(f"{k} {v:.2f}" for k, v in r["probe_r2"].items()))
@@ -175,8 +210,26 @@ def stage1_line(r: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
-def collapse_reasons(r: dict[str, Any], min_active_dims: int, max_true_over_shuffled: float) -> list[str]:
-    """Why a stage-1 report shows an unused latent (empty: it is in use)."""
+#: the verdict's defaults (stage1.health): chosen from the committed runs (results/learn/**/
+#: stage1_health.json), whose working latents score true/shuffled 0.13-0.36 and a translation
+#: probe R² of 0.76-0.90, so that a few per cent better than a z the decoder ignores cannot pass
+MAX_TRUE_OVER_SHUFFLED = 0.8
+MIN_PROBE_R2 = 0.3
+#: the probe group the verdict reads: the arm's motion (LIBERO's rotation deltas are often ~0)
+PROBE_GROUP = "translation"
+
+
+def collapse_reasons(r: dict[str, Any], min_active_dims: int = 2,
+                     max_true_over_shuffled: float = MAX_TRUE_OVER_SHUFFLED,
+                     max_true_over_shuffled_same_episode: float = MAX_TRUE_OVER_SHUFFLED,
+                     min_probe_r2: float = MIN_PROBE_R2) -> list[str]:
+    """Why a stage-1 report shows a latent that is not a latent action (empty: it is one).
+
+    A z the decoder uses must beat another episode's z (``true_over_shuffled``) and, decisively,
+    the z of a distant frame of the same episode (``true_over_shuffled_same_episode``): a code
+    of which episode or layout a frame comes from beats the first and ties the second. The
+    linear probe from z to the action chunk must explain ``min_probe_r2`` of the held-out
+    translation's variance. A comparison the report lacks fails."""
     why = []
     if r["active_dims"] < min_active_dims:
         why.append(f"{r['active_dims']} of {r['latent_dim']} latent dims are active (posterior-mean variance "
@@ -184,7 +237,16 @@ def collapse_reasons(r: dict[str, Any], min_active_dims: int, max_true_over_shuf
     q = r["ratios"]["true_over_shuffled"]
     if not q <= max_true_over_shuffled:  # nan fails too
         why.append(f"the decoder's future error with the true z is {q:.3f} x its error with a shuffled z "
-                   f"(need <= {max_true_over_shuffled})")
+                   f"of another episode (need <= {max_true_over_shuffled})")
+    q = r["ratios"].get("true_over_shuffled_same_episode", math.nan)
+    if not q <= max_true_over_shuffled_same_episode:
+        why.append(f"the decoder's future error with the true z is {q:.3f} x its error with the z of a distant "
+                   f"frame of the same episode (need <= {max_true_over_shuffled_same_episode}; near 1: z says "
+                   "which episode a frame is from, not what the arm does)")
+    r2 = (r.get("probe_r2") or {}).get(PROBE_GROUP, math.nan)
+    if not r2 >= min_probe_r2:
+        why.append(f"a linear probe from z explains R² {r2:.3f} of the held-out {PROBE_GROUP} actions "
+                   f"(need >= {min_probe_r2})")
     return why
 
 
