@@ -360,3 +360,24 @@ def test_learn_spec_writes_a_splits_eval_spec_for_wamcore_eval(tmp_path, capsys)
     assert load_spec(str(out)).placements.seed == 3001
     assert main(["learn", "spec", "--split", "val_nope"]) == 2
     assert "this size's splits are ['test', 'val_train', 'val_heldout', 'record']" in capsys.readouterr().err
+
+
+def test_provenance_keeps_the_first_start_and_a_rerun_that_ran_nothing_changes_it_not(tmp_path):
+    from wamcore.eval.protocol import episodes_in, provenance, write_provenance
+
+    folder = tmp_path / "f"
+    assert episodes_in(folder) == 0
+    _folder(folder, learn_spec(), {"libero_object": [1]}, {"name": "p"})
+    first = {**provenance(), "date": "2027-01-01T00:00:00Z"}
+    write_provenance(folder, first, 0)
+    saved = json.loads((folder / "provenance.json").read_text())
+    assert saved["start"]["date"] == "2027-01-01T00:00:00Z" and "resumed" not in saved
+    assert saved["start"]["load_avg"] is None or len(saved["start"]["load_avg"]) == 3
+    write_provenance(folder, provenance(), episodes_in(folder))  # a rerun with nothing left to do
+    assert json.loads((folder / "provenance.json").read_text()) == saved
+    with open(folder / "results.jsonl", "a") as f:  # a resumed run that finished one more episode
+        f.write(json.dumps({"suite": "libero_object", "task": 0, "episode": 1, "success": False, "steps": 1,
+                            "error": None}) + "\n")
+    write_provenance(folder, provenance(), 1)
+    again = json.loads((folder / "provenance.json").read_text())
+    assert again["start"] == saved["start"] and again["resumed"] is True

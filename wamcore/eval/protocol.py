@@ -264,6 +264,21 @@ def provenance() -> dict[str, Any]:
             "cpus": os.cpu_count(), "code_commit": sha, "code_dirty": dirty}
 
 
-def write_provenance(folder: str | Path, start: dict[str, Any]) -> None:
-    """``provenance.json`` of a results folder: the start's and the end's provenance."""
-    atomic_write_json(Path(folder) / PROVENANCE_FILE, {"start": start, "end": provenance()})
+def write_provenance(folder: str | Path, start: dict[str, Any], episodes_before: int) -> None:
+    """``provenance.json`` of a results folder: the first start's and the last end's provenance.
+    A rerun that evaluated nothing (``episodes_before`` is the folder's count now) leaves it as it is."""
+    from wamcore.eval.results import read_records
+
+    path = Path(folder) / PROVENANCE_FILE
+    old = json.loads(path.read_text()) if path.is_file() else None
+    if old is not None and len(read_records(folder)) == episodes_before:
+        return
+    atomic_write_json(path, {"start": (old or {}).get("start", start), "end": provenance(),
+                             **({"resumed": True} if old is not None or episodes_before else {})})
+
+
+def episodes_in(folder: str | Path) -> int:
+    """Finished episodes a results folder holds (0 before its first)."""
+    from wamcore.eval.results import read_records
+
+    return len(read_records(folder)) if Path(folder).is_dir() else 0

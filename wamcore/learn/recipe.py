@@ -523,7 +523,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
 
         timed(f"eval_{tag}", evaluate)
     if "val" in steps:
-        from wamcore.eval.protocol import provenance, write_provenance
+        from wamcore.eval.protocol import episodes_in, provenance, write_provenance
         from wamcore.export.loader import load_policy
 
         def validate():
@@ -539,12 +539,12 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
                     curve = step != max(found) and cfg.curve_trials is not None
                     use = vspec.model_copy(update={"trials_per_task": min(cfg.curve_trials, split.trials)}) \
                         if curve else vspec
-                    start = provenance()
+                    start, before = provenance(), episodes_in(folder)
                     summary = run_eval(load_policy(found[step]), use, folder, workers=cfg.sim_workers,
                                        video=step == max(found), video_fps=cfg.video_fps, progress=progress,
                                        mujoco_gl=mujoco_gl,
                                        policy_info={"policy": str(found[step]), "name": run.policy.name})
-                    write_provenance(folder, start)
+                    write_provenance(folder, start, before)
                     rows[f"{split.name}/{step}"] = summary["pooled"]
             return rows
 
@@ -553,6 +553,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
         from wamcore.eval.protocol import (
             check_test_allowed,
             close_test_evaluation,
+            episodes_in,
             open_test_evaluation,
             provenance,
             write_provenance,
@@ -568,11 +569,11 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
                                    "to evaluate on test; train stage 2 to it first")
             policy = load_policy(found[step])  # before the ledger counts anything: a bad checkpoint costs no test
             entry, folder = open_test_evaluation(out, tag, step, allow_test_reuse)
-            start = provenance()
+            start, before = provenance(), episodes_in(folder)
             summary = run_eval(policy, test_spec(cfg), folder, workers=cfg.sim_workers, video=True,
                                video_fps=cfg.video_fps, progress=progress, mujoco_gl=mujoco_gl,
                                policy_info={"policy": str(found[step]), "name": run.policy.name})
-            write_provenance(folder, start)
+            write_provenance(folder, start, before)
             close_test_evaluation(out, entry["n"], summary)
             return {"folder": str(folder), "n": entry["n"], **summary["pooled"]}
 
