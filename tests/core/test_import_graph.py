@@ -21,25 +21,20 @@ def _module_name(path: Path) -> str:
 
 MODULES = {_module_name(p): p for p in ROOT.rglob("*.py")}
 
-#: lowest first; a module may import its own layer and those below. A module's layer is that of
-#: its longest listed prefix. Where this differs from README.md's drawing, the code decides and
-#: the reason is given.
+#: lowest first, in the order README.md's package drawing lists them (checked below); a module
+#: may import its own layer and those below. A module's layer is that of its longest listed prefix.
 LAYERS = [
     # what everything reads: errors, atomic files, the spec models, the policy protocol
     ["wamcore", "wamcore.errors", "wamcore.io", "wamcore.deprecation", "wamcore.protocol", "wamcore.specs",
      "wamcore.overrides"],
-    # the backbone plugin: interface, shared adapter parts, discovery, its contract suite, shipped configs
-    ["wamcore.adapter", "wamcore.backbone", "wamcore.plugins", "wamcore.contract", "wamcore.configs"],
-    ["wamcore.vision", "wamcore.world"],
-    ["wamcore.action"],  # the expert's DiT reuses the world model's layers
-    ["wamcore.data"],  # frame caching reads vision's fingerprints; normalisation is the policy's
-    ["wamcore.policy", "wamcore.scripted"],
-    ["wamcore.train"],
+    ["wamcore.adapter"], ["wamcore.backbone"], ["wamcore.plugins"], ["wamcore.contract"], ["wamcore.configs"],
+    ["wamcore.vision"], ["wamcore.world"], ["wamcore.action"],  # the expert's DiT reuses the world's layers
+    ["wamcore.data"],  # below policy: the runtime normalises with data.normalize
+    ["wamcore.policy"], ["wamcore.scripted"], ["wamcore.train"],
     ["wamcore.export"],  # exports are made from and loaded beside training checkpoints
     # hub.py publishes an export with its evaluation summary and resolves the hub ids eval names
     ["wamcore.eval", "wamcore.export.hub"],
-    ["wamcore.serve", "wamcore.bench", "wamcore.demo", "wamcore.learn"],
-    ["wamcore.cli"],
+    ["wamcore.serve"], ["wamcore.bench"], ["wamcore.demo"], ["wamcore.learn"], ["wamcore.cli"],
 ]
 #: old names of moved modules, kept importable: they re-export their new home (a higher layer),
 #: and nothing in wamcore may import them
@@ -138,6 +133,16 @@ def test_the_scan_sees_the_whole_package():
     assert "wamcore.data.normalize" in graph["wamcore.data.windows"]
     assert {"wamcore.export.loader", "wamcore.export.hub"} <= graph["wamcore.eval.policies"]
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_the_layers_are_the_order_readme_draws():
+    readme = (ROOT.parent / "README.md").read_text(encoding="utf-8")
+    start = readme.index("```\nwamcore/\n")
+    drawing = readme[start:readme.index("```\n", start + 4)]
+    drawn = [f"wamcore.{ln.split()[0].rstrip('/').removesuffix('.py')}" for ln in drawing.splitlines()[2:]
+             if ln.startswith("  ") and not ln.startswith("   ")]
+    listed = [p for layer in LAYERS for p in layer if p in drawn]
+    assert listed == drawn, f"README.md draws {drawn}; LAYERS orders them {listed}"
 
 
 def test_no_module_imports_itself_back():
