@@ -381,3 +381,18 @@ def test_provenance_keeps_the_first_start_and_a_rerun_that_ran_nothing_changes_i
     write_provenance(folder, provenance(), 1)
     again = json.loads((folder / "provenance.json").read_text())
     assert again["start"] == saved["start"] and again["resumed"] is True
+
+
+def test_the_test_checkpoint_and_the_draw_are_pinned_from_the_first_call(tmp_path):
+    from wamcore.errors import ConfigError
+
+    size = RecipeSize.model_validate({**SIZES["ci"].model_dump(mode="json"), "test_checkpoint": 4})
+    out = tmp_path / "run"
+    with pytest.raises(RuntimeError, match="size.test_checkpoint"):
+        run_recipe(out, size, steps=("test",), progress=False)
+    other = RecipeSize.model_validate({**size.model_dump(mode="json"), "test_checkpoint": 2})
+    with pytest.raises(ConfigError, match=r"size.test_checkpoint 4 -> 2"):  # chosen after training: refused
+        run_recipe(out, other, steps=("test",), progress=False)
+    with pytest.raises(ConfigError, match=r"size.draw 0 -> 1"):
+        run_recipe(out, with_draw(size, 1), steps=("test",), progress=False)
+    assert json.loads((out / "recipe.json").read_text())["size"]["test_checkpoint"] == 4
