@@ -59,9 +59,11 @@ class EvalSpec(StrictModel):
     (the simulator's own convention); ``binarize_gripper`` sends sign(g). ``hard_reset`` is
     robosuite's (rebuild the simulation on every reset, the upstream default); ``false`` reuses
     it, about 10x faster per reset, and init states are set in full either way.
-    ``placements`` (recording only): trial ``i`` starts from a wide placement sampled by
+    ``placements``: trial ``i`` starts from a wide placement sampled by
     :mod:`wamcore.eval.placements` instead of the official init state ``i``; left out of the
-    saved spec when unset, so specs saved before the field existed compare equal.
+    saved spec when unset, so specs saved before the field existed compare equal. With placements
+    a spec evaluates too: a validation set's keys are sampled placements (docs/protocol.md).
+    ``split`` names the keys (``val...``: placements; ``test...``: the official init states).
     """
 
     version: Literal[1] = EVAL_SPEC_VERSION
