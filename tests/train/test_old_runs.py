@@ -140,3 +140,10 @@ def test_an_export_config_that_lacks_a_field_reads_its_implied_value(tmp_path):
     (tmp_path / "export" / MANIFEST_FILE).write_text(json.dumps(manifest))
     policy, _ = load_export(tmp_path / "export")
     assert {k: getattr(policy.config.world, k) for k in OLD_VALUES} == OLD_VALUES
+
+
+def test_an_old_checkpoint_config_file_read_as_a_policy_config_reads_the_old_values():
+    from wamcore.policy.config import load_policy_config
+
+    config = load_policy_config(STAGE2 / "config.json")
+    assert {k: getattr(config.world, k) for k in OLD_VALUES} == OLD_VALUES

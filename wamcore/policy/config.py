@@ -15,7 +15,7 @@ import yaml
 from pydantic import Field, PositiveFloat, PositiveInt, ValidationError, model_validator
 
 from wamcore.action.spec import FlowExpertSpec
-from wamcore.deprecation import rename_keys
+from wamcore.deprecation import rename_keys, with_implied_fields
 from wamcore.errors import ConfigError, describe_parse_error, format_validation_error, invalid_message
 from wamcore.specs import SPEC_VERSION, BackboneSpec, FreezeSpec, QueryLayout, SpecError, StrictModel
 from wamcore.vision.encoder import VisionEncoderSpec
@@ -261,6 +261,8 @@ def read_config_file(path: str | Path) -> dict:
 
 def load_policy_config(path: str | Path) -> PolicyConfig:
     data = read_config_file(path)
+    if str(data.get("format", "")).startswith("wamcore-"):  # a checkpoint's or export's config.json
+        data = with_implied_fields(data)  # fields it lacks read as the run had them, not today's defaults
     if "policy" in data and isinstance(data["policy"], dict):
         data = data["policy"]
     return PolicyConfig.from_dict(data, source=str(path))
