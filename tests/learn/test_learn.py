@@ -693,8 +693,13 @@ def test_own_spec_is_the_recording_over_its_training_placements():
         RecipeSize(yaw_range=4.0)
 
 
-@pytest.mark.parametrize("name, folder", [("cpu", "swap_layouts/record_noise"),
-                                          ("cpu_official_style", "final_official_style/constant_lr")])
+def _measured():
+    from wamcore.learn.recipe import MEASURED
+
+    return [(n, f) for n, f in MEASURED.items() if f is not None]  # the others: tests/learn/test_protocol.py
+
+
+@pytest.mark.parametrize("name, folder", _measured())
 def test_the_named_recipe_sizes_are_the_measured_ones(name, folder):
     # each named size gives exactly the run config its committed result was trained with (its size
     # file plus its --set items, recipe.json), and the result's size file reads back to it
