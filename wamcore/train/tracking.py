@@ -8,7 +8,9 @@ imported only when a run asks for them.
 What goes to the tracker besides the metrics: the run config (as validated, overrides
 merged), the observation contract, the health reports (the stage's own ``<kind>_health.json``
 in the run folder, and for stage 2 the ``stage1_health.json`` of the stage-1 run it starts
-from) and the evaluation summaries of the run's checkpoints (:func:`log_eval_summary`).
+from) and the evaluation summaries of the run's checkpoints (:func:`log_eval_summary`; W&B takes
+them after the run's last step, plotted against ``eval/checkpoint_step``: it drops a row logged
+below a run's last step, with a warning that ``silent=True`` hides).
 
 A resumed run continues the same tracker run: ``tracking.json`` in the run folder keeps the
 W&B run id (reopened with ``resume="allow"``), and TensorBoard purges the events after the
