@@ -15,6 +15,7 @@ from wamcore.adapter import (
     BackboneOutput,
     CanonicalBatch,
     PreparedInputs,
+    ReferencePrompt,
     images_for_sample,
 )
 from wamcore.contract import ContractSubject, ContractViolation, run_clause
@@ -112,6 +113,27 @@ class SkipsMaskInTrain(Qwen3VLAdapter):
             prepared = PreparedInputs(prepared.input_ids, torch.ones_like(prepared.attention_mask),
                                       prepared.model_kwargs)
         return super().run_backbone(prepared, inputs_embeds)
+
+
+class ViewsInCompletionOrder(Qwen3VLAdapter):
+    """Preprocesses the views in a thread pool and lays them out in the order they finish
+    ("whichever camera is ready first")."""
+
+    def prepare(self, batch):
+        from concurrent.futures import ThreadPoolExecutor, as_completed
+
+        from wamcore.backbone.qwen_family import image_arrays, image_size_kwargs
+
+        with ThreadPoolExecutor(max_workers=len(batch.images)) as pool:
+            jobs = {pool.submit(self.image_processor, images=image_arrays(list(x)),
+                                **image_size_kwargs(self.spec.image_size)): v for v, x in batch.images.items()}
+            order = tuple(jobs[f] for f in as_completed(jobs))
+        saved = self.supported_views
+        self.supported_views = order + tuple(v for v in saved if v not in order)
+        try:
+            return super().prepare(batch)
+        finally:
+            self.supported_views = saved
 
 
 # --------------------------------------------------------------------------- gradients of the right size
@@ -285,6 +307,24 @@ class DropsStopWords(Qwen3VLAdapter):
         return super().reference_prompt(_without_stop_words(batch))
 
 
+class LeavesOutChatRoles(Qwen3VLAdapter):
+    """Leaves the chat template's roles out of the prompt ("the turn markers are enough"), in
+    prepare() and reference_prompt() alike, so the two agree."""
+
+    def build_backbone(self, spec):
+        import dataclasses
+
+        model = super().build_backbone(spec)
+        self.prompt_tokens = dataclasses.replace(self.prompt_tokens, user=(), assistant=())
+        return model
+
+    def reference_prompt(self, batch):
+        prompt = super().reference_prompt(batch)
+        texts = [t.replace("<|im_start|>user\n", "<|im_start|>").replace("<|im_start|>assistant\n", "<|im_start|>")
+                 for t in prompt.text]
+        return ReferencePrompt(text=texts, images=prompt.images, kwargs=prompt.kwargs)
+
+
 class ZeroPositionTable(Qwen3VLAdapter):
     """Keeps the vision tower's position table zero-initialised in the tiny preset (as some
     models' own _init_weights leave it), so the image grid never reaches the model."""
@@ -299,7 +339,8 @@ class ZeroPositionTable(Qwen3VLAdapter):
 MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInAClosure, SortsByLength,
            KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures, HardCodedImageBudget,
            IgnoresQueryOrder, BlankKeepsPrevious, ParameterFreeAlignment, FrameCache,
-           ViewsBySet, SquareBeforeTiling, DropsStopWords, ZeroPositionTable)
+           ViewsBySet, SquareBeforeTiling, DropsStopWords, ZeroPositionTable, LeavesOutChatRoles,
+           ViewsInCompletionOrder)
 for cls in MUTANTS:
     cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
 
@@ -313,6 +354,7 @@ CASES = [
     (TokenizerInAClosure, "tokenizer_unchanged", 23, "(adapter._encode (closure)) is not what it was"),
     (SortsByLength, "batch_independence", 3, "is not its own real-token pattern"),
     (KeepsPreparedOnSelf, "concurrency", 25, "two forwards at once on one adapter"),
+    (ViewsInCompletionOrder, "concurrency", 25, "preprocessing slowed by 100 ms, prepare() gives other"),
     (SkipsMaskInTrain, "determinism_gradients", 4, "between train and eval mode"),
     (ScalesLatentGradient, "determinism_gradients", 4, "along latent_action_queries: autograd gives"),
     (DetachesWristFeatures, "determinism_gradients", 4, "along the vision parameters, every view present"),
@@ -326,6 +368,7 @@ CASES = [
     (DropsStopWords, "reference_inputs", 17, "does not contain its instruction"),
     (DropsStopWords, "model_inputs", 20, "does not contain its instruction"),
     (ZeroPositionTable, "query_influence", 2, "'visual.pos_embed.weight' is zero everywhere"),
+    (LeavesOutChatRoles, "reference_inputs", 17, "is not the checkpoint's chat template rendered"),
 ]
 
 

@@ -64,11 +64,26 @@ TINY_LINEAR_ATTENTION = {
 # --------------------------------------------------------------------------- tiny configs
 
 
+#: the Qwen3-VL chat template's rendering of user turns of images and text (no system turn),
+#: as the hub checkpoints' chat_template gives it; the tiny checkpoint carries it, so the
+#: contract can build the reference prompt from the checkpoint's files
+QWEN_CHAT_TEMPLATE = (
+    r"{% for message in messages %}{{ '<|im_start|>' + message.role + '\n' }}"
+    r"{% if message.content is string %}{{ message.content }}{% else %}{% for c in message.content %}"
+    r"{% if c.type == 'image' %}{{ '<|vision_start|><|image_pad|><|vision_end|>' }}"
+    r"{% elif c.type == 'text' %}{{ c.text }}{% endif %}{% endfor %}{% endif %}{{ '<|im_end|>\n' }}{% endfor %}"
+    r"{% if add_generation_prompt %}{{ '<|im_start|>assistant\n' }}{% endif %}"
+)
+
+
 def tiny_tokenizer():
-    """Byte-level tokenizer with the Qwen special tokens (``<|endoftext|>`` pads, as in Qwen)."""
+    """Byte-level tokenizer with the Qwen special tokens (``<|endoftext|>`` pads, as in Qwen)
+    and the chat template's rendering of image-and-text user turns."""
     from wamcore.backbone.tokenizer import build_byte_tokenizer
 
-    return build_byte_tokenizer(QWEN_SPECIAL_TOKENS, pad_token=QWEN_PAD_TOKEN)
+    tok = build_byte_tokenizer(QWEN_SPECIAL_TOKENS, pad_token=QWEN_PAD_TOKEN)
+    tok.chat_template = QWEN_CHAT_TEMPLATE
+    return tok
 
 
 def tiny_vocab_size(tokenizer) -> int:

@@ -252,7 +252,7 @@ class SmolVLMAdapter(TransformersAdapter):
             texts.append(f"{IM_START}User:{MARKUP['image_token'] * len(sample)}{batch.instructions[i]}"
                          f"{MARKUP['end_of_utterance_token']}\nAssistant:{queries}")
         kwargs = dict(do_image_splitting=False, max_image_size={"longest_edge": self.spec.image_size})
-        return ReferencePrompt(texts, images, {"images_kwargs": kwargs})
+        return ReferencePrompt(text=texts, images=images, kwargs={"images_kwargs": kwargs})
 
     def run_backbone(self, prepared: PreparedInputs, inputs_embeds: torch.Tensor) -> torch.Tensor:
         ids = prepared.input_ids.to(self.device)

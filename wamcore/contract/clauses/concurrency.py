@@ -9,7 +9,7 @@ from typing import Any
 import torch
 
 from wamcore.adapter import BackboneAdapter, BackboneOutput, CanonicalBatch
-from wamcore.contract.clauses._base import ContractSubject, _forward, _max_diff, _violate
+from wamcore.contract.clauses._base import ContractSubject, _call, _forward, _max_diff, _violate
 from wamcore.contract.strategies import BatchRecipe
 
 #: how long a thread waits at the gate for the other one (a broken adapter may never arrive)
@@ -65,6 +65,81 @@ def _same(a: BackboneOutput, b: BackboneOutput) -> str | None:
     return None
 
 
+def find_image_processors(adapter: BackboneAdapter) -> list[Any]:
+    """The transformers image processors the adapter can reach (the same walk as the
+    tokenizer search of clause 23)."""
+    from transformers.image_processing_utils import ImageProcessingMixin
+
+    from wamcore.contract.clauses.instruction import find_objects
+
+    return list(find_objects(adapter, ImageProcessingMixin).values())
+
+
+class _SlowView:
+    """While active, every call of the adapter's image processors whose images include one of
+    ``shape`` (height, width) sleeps first: a preprocessing step that is slow for one view,
+    as a large main camera is beside a small wrist camera."""
+
+    DELAY_S = 0.1
+
+    def __init__(self, processors: list[Any], shape: tuple[int, int]):
+        self.classes = list(dict.fromkeys(type(p) for p in processors))
+        self.shape = shape
+        self.saved: list[tuple[type, str, Any]] = []
+
+    def _has_shape(self, value: Any) -> bool:
+        if isinstance(value, (list, tuple)):
+            return any(self._has_shape(v) for v in value)
+        shape = getattr(value, "shape", None)
+        return shape is not None and len(shape) >= 2 and tuple(shape[:2]) == self.shape
+
+    def __enter__(self):
+        import time
+
+        for cls in self.classes:
+            for name in ("__call__", "preprocess"):
+                original = cls.__dict__.get(name)
+                if original is None:
+                    continue
+
+                def slowed(this, *args, _original=original, **kwargs):
+                    if self._has_shape(list(args) + list(kwargs.values())):
+                        time.sleep(self.DELAY_S)
+                    return _original(this, *args, **kwargs)
+
+                self.saved.append((cls, name, original))
+                setattr(cls, name, slowed)
+        return self
+
+    def __exit__(self, *exc):
+        for cls, name, original in reversed(self.saved):
+            setattr(cls, name, original)
+        return False
+
+
+def _slow_preprocessing(adapter: BackboneAdapter, views: tuple[str, ...]) -> int:
+    """``prepare`` gives the same inputs when one view's preprocessing is slow: results taken
+    in completion order (a thread pool over the views) would swap the views' slots."""
+    processors = find_image_processors(adapter)
+    if not processors or len(views) < 2:
+        return 0
+    sizes = ((48, 64),) + tuple((24 + 8 * k, 40 - 4 * k) for k in range(1, len(views)))
+    batch = BatchRecipe(("put the bowl on the plate", "open"), views, 48, 64, 44, None, sizes, "scene").build()
+    plain = _call("prepare()", adapter.prepare, batch)
+    for view, shape in zip(views, sizes):
+        with _SlowView(processors, shape):
+            slow = _call("prepare() with one view's preprocessing slowed", adapter.prepare, batch)
+        for name, a, b in (("input_ids", slow.input_ids, plain.input_ids),
+                           *((k, slow.model_kwargs.get(k), v) for k, v in plain.model_kwargs.items())):
+            if isinstance(b, torch.Tensor) and (not isinstance(a, torch.Tensor) or a.shape != b.shape
+                                                or not torch.equal(a, b)):
+                raise _violate("concurrency", f"with the {view!r} view's image preprocessing slowed by "
+                               f"{_SlowView.DELAY_S * 1000:.0f} ms, prepare() gives other {name}: the views' results are "
+                               "taken in completion order (a thread pool or as_completed over the views), so a slow "
+                               "camera swaps the main and wrist slots; collect them in supported_views order")
+    return len(views)
+
+
 def check_concurrency(subject: ContractSubject, examples: int) -> dict[str, Any]:
     adapter = subject.build()
     views = adapter.supported_views
@@ -76,6 +151,7 @@ def check_concurrency(subject: ContractSubject, examples: int) -> dict[str, Any]
         BatchRecipe(("turn on the stove and then open the top drawer",), views, 48, 32, 42, None, None,
                     "noise").build(),
     ]
+    slowed = _slow_preprocessing(adapter, views)  # first: it needs one thread only
     alone = [_forward(adapter, b) for b in batches]
     rounds = max(1, examples)
     for r in range(rounds):
@@ -115,4 +191,4 @@ def check_concurrency(subject: ContractSubject, examples: int) -> dict[str, Any]
                                f"{batches[i].batch_size} gets other {diff} than when it runs alone: one thread is "
                                "served another's inputs (prepare()'s result, images or the instruction kept on self "
                                "between prepare and the model), as in a policy server answering two clients")
-    return {"threads": len(batches), "rounds": rounds}
+    return {"threads": len(batches), "rounds": rounds, "views_slowed": slowed}

@@ -137,7 +137,6 @@ def _check_modes_and_groups(adapter, batch, groups: dict[str, list[str]]) -> Non
                                f"eval mode on a padded batch of {batch.batch_size}: the forward takes another path "
                                "in train mode (a padding mask, positions or an image argument left out when "
                                "self.training, augmentation the caller did not ask for)")
-    _check_gradient_scale(adapter, batch)
     backbone_groups = [g for g in groups if g != "query_embeddings"]
     for out_name, own in (("latent_action_states", "latent_action_queries"), ("flow_states", "flow_queries")):
         adapter.zero_grad(set_to_none=True)
@@ -150,6 +149,9 @@ def _check_modes_and_groups(adapter, batch, groups: dict[str, list[str]]) -> Non
                 raise _violate(key, f"a loss on {out_name} alone reaches no parameter of trainable group {g!r}: that "
                                "output group is cut from the backbone (detached, computed from a copy, or read "
                                "before the layers run)")
+    adapter.zero_grad(set_to_none=True)
+    # present is not enough: of the right size (after the presence checks, which say more)
+    _check_gradient_scale(adapter, batch)
     adapter.zero_grad(set_to_none=True)
 
 

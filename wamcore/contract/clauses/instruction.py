@@ -245,10 +245,15 @@ def find_tokenizers(adapter: BackboneAdapter) -> dict[str, Any]:
     attributes and its modules', processors and namespaces inside them, and the closures of
     functions it keeps (a tokenizer held only by a lambda or a bound method is still the one
     it calls). Not by the name ``tokenizer``."""
+    from transformers import PreTrainedTokenizerBase
+
+    return find_objects(adapter, PreTrainedTokenizerBase)
+
+
+def find_objects(adapter: BackboneAdapter, kind: type) -> dict[str, Any]:
+    """Every instance of ``kind`` the adapter can reach (see :func:`find_tokenizers`), by path."""
     import functools
     import types
-
-    from transformers import PreTrainedTokenizerBase
 
     found: dict[int, tuple[str, Any]] = {}
     seen: set[int] = set()
@@ -259,7 +264,7 @@ def find_tokenizers(adapter: BackboneAdapter) -> dict[str, Any]:
         if id(obj) in seen or depth > 5 or isinstance(obj, (str, bytes, int, float, torch.Tensor, type)):
             continue
         seen.add(id(obj))
-        if isinstance(obj, PreTrainedTokenizerBase):
+        if isinstance(obj, kind):
             found.setdefault(id(obj), (path, obj))
             continue
         if isinstance(obj, dict):

@@ -159,7 +159,7 @@ def run_processor(rig: ReferenceRig, key: str, batch: CanonicalBatch) -> dict[st
     from transformers.utils import logging as hf_logging
 
     prompt = _call("reference_prompt()", rig.adapter.reference_prompt, batch)
-    _check_prompt_is_the_batch(key, rig.adapter, batch, prompt)
+    _check_prompt_is_the_batch(key, rig.adapter, batch, prompt, rig.processor)
     verbosity = hf_logging.get_verbosity()
     hf_logging.set_verbosity_error()
     try:
@@ -183,8 +183,50 @@ def _flat_images(images: Any) -> list[Any]:
     return out
 
 
+def _chat_template(processor: Any) -> tuple[Any, str] | None:
+    """The checkpoint's chat template and what renders it (the processor's own, else its
+    tokenizer's), or None where the checkpoint has none."""
+    for owner in (processor, getattr(processor, "tokenizer", None)):
+        template = getattr(owner, "chat_template", None)
+        if isinstance(template, str) and template and hasattr(owner, "apply_chat_template"):
+            return owner, template
+    return None
+
+
+def _check_chat_template(key: str, adapter: BackboneAdapter, batch: CanonicalBatch, prompt: ReferencePrompt,
+                         processor: Any) -> bool:
+    """Where the checkpoint has a chat template, each reference text is that template's
+    rendering of one user turn (the sample's images, then its instruction) with the
+    generation prompt, then the query placeholders: the prompt comes from the checkpoint's
+    files, not from the adapter."""
+    from wamcore.adapter import images_for_sample
+
+    found = _chat_template(processor)
+    if found is None:
+        return False
+    owner, _ = found
+    for i, (text, instruction) in enumerate(zip(prompt.text, batch.instructions)):
+        n = len(images_for_sample(batch, i, adapter.supported_views))
+        messages = [{"role": "user", "content": [*({"type": "image"} for _ in range(n)),
+                                                 {"type": "text", "text": instruction}]}]
+        try:
+            want = owner.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        except Exception as exc:
+            raise _violate(key, f"the checkpoint's chat template does not render a user turn of {n} image(s) and "
+                           f"text: {type(exc).__name__}: {exc}") from exc
+        if not text.startswith(want):
+            at = next((k for k, (a, b) in enumerate(zip(text, want)) if a != b), min(len(text), len(want)))
+            raise _violate(key, f"reference_prompt()'s text for sample {i} is not the checkpoint's chat template "
+                           f"rendered for its images and instruction (they part at character {at}: "
+                           f"{text[max(0, at - 12): at + 12]!r} where the template gives "
+                           f"{want[max(0, at - 12): at + 12]!r}): the prompt left out or rewrote the chat markup "
+                           "(roles, turn markers, the generation prompt), in prepare() and reference_prompt() alike "
+                           f"({DOC})")
+    return True
+
+
 def _check_prompt_is_the_batch(key: str, adapter: BackboneAdapter, batch: CanonicalBatch,
-                               prompt: ReferencePrompt) -> None:
+                               prompt: ReferencePrompt, processor: Any = None) -> None:
     """The reference is the canonical batch itself, not the adapter's reading of it: its
     images are the batch's views bitwise (present views, in ``supported_views`` order, at
     their own sizes), each text holds its instruction verbatim, and ends with the query
@@ -223,6 +265,8 @@ def _check_prompt_is_the_batch(key: str, adapter: BackboneAdapter, batch: Canoni
         if not text.endswith(queries):
             raise _violate(key, f"reference_prompt()'s text for sample {i} does not end with the query placeholders "
                            f"in the layout's order ({n_la} x {la}, {n_fl} x {fl}, {adapter.layout.order})")
+    if processor is not None:
+        _check_chat_template(key, adapter, batch, prompt, processor)
 
 
 def _within_limit(adapter: BackboneAdapter, text: str) -> str:
@@ -310,7 +354,8 @@ def check_reference_inputs(subject: ContractSubject, examples: int) -> dict[str,
             compared.add(name)
 
     prop()
-    return {"reference": "checkpoint processor", "compared": ",".join(sorted(compared))}
+    return {"reference": "checkpoint processor", "compared": ",".join(sorted(compared)),
+            "chat_template": "checkpoint's" if _chat_template(rig.processor) is not None else "none"}
 
 
 # --------------------------------------------------------------------------- clause 20
