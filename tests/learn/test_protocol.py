@@ -219,6 +219,16 @@ def test_the_ledger_counts_each_test_evaluation_once_and_refuses_a_second(tmp_pa
     got = ledger_summary(run)
     assert got["test_evaluations"] == 2 and got["evaluations"][0]["results"] == {"libero_object": [3, 4]}
     assert got["evaluations"][0]["finished"] and not got["evaluations"][1]["finished"]
+    # a ledger edited to a higher limit or with entries dropped does not open test again
+    kept = (run / LEDGER_FILE).read_text()
+    (run / LEDGER_FILE).write_text(json.dumps({**json.loads(kept), "limit": 9}))
+    with pytest.raises(TestReuseError, match="2 test evaluation"):
+        open_test_evaluation(run, "subgoal", 3000)
+    folder.mkdir(parents=True)
+    f2.mkdir(parents=True)
+    (run / LEDGER_FILE).write_text(json.dumps({"limit": 1, "evaluations": []}))
+    with pytest.raises(TestReuseError, match=r"holds test folders it does not list: \['eval/test/subgoal/01-step"):
+        open_test_evaluation(run, "subgoal", 4000)
     (run / LEDGER_FILE).write_text("{not json")
     with pytest.raises(TestReuseError, match="unreadable"):
         check_test_allowed(run, "subgoal", 4000)
@@ -275,10 +285,10 @@ def test_the_results_index_is_generated_from_each_folders_files(tmp_path, capsys
     test = make_test_spec(ROAM).model_copy(update={"trials_per_task": 2})
     prov = {"start": {"date": "2027-01-02T03:04:05Z", "load_avg": [2.1, 2, 2], "code_commit": "abcdef123456",
                       "code_dirty": False}, "end": {"load_avg": [2.5, 2, 2]}}
+    open_test_evaluation(new, "subgoal", 4000)  # the ledger counts it before the folder is made
     _folder(new / "eval/test/subgoal/01-step-00004000", test,
             {"libero_object": [1, 1], "libero_object_swap": [0, 1]}, {"name": "learn-qwen3vl", "policy":
                                                                        "run/step-00004000"}, prov)
-    open_test_evaluation(new, "subgoal", 4000)
     _folder(new / "eval/val/val_heldout/subgoal/step-00004000", val_spec(ROAM, ROAM.val[1]).model_copy(
         update={"trials_per_task": 3}), {"libero_object": [1, 0, 0]}, {"name": "learn-qwen3vl"})
     old = root / "old"
@@ -324,7 +334,8 @@ def test_the_report_shows_the_split_and_the_runs_test_ledger(tmp_path):
             {"libero_object": [1], "libero_object_swap": [0]}, {"name": "learn-qwen3vl", "policy": "p"})
     page = build_report(folder, tmp_path / "rep").read_text()
     assert "split <b>test</b>" in page and "test ledger" not in page  # no ledger yet: nothing claimed
-    open_test_evaluation(run, "subgoal", 4000)
+    (run / LEDGER_FILE).write_text(json.dumps({"limit": 1, "evaluations": [
+        {"n": 1, "arm": "subgoal", "step": 4000, "folder": "eval/test/subgoal/01-step-00004000", "finished": None}]}))
     page = build_report(folder, tmp_path / "rep2").read_text()
     assert "test ledger of this run: 1 test evaluation(s), limit 1 (../../../../test_ledger.json)" in page
 

@@ -173,10 +173,17 @@ def check_test_allowed(run: str | Path, arm: str, step: int, allow_test_reuse: b
     run = Path(run)
     ledger = read_ledger(run)
     entries = ledger["evaluations"]
+    # a ledger that lost entries (deleted, rewritten) does not reset the count: every test folder counts
+    folders = sorted(str(f.relative_to(run)) for f in run.glob("eval/test/*/[0-9][0-9]-step-*") if f.is_dir())
+    unlisted = sorted(set(folders) - {e.get("folder") for e in entries})
+    if unlisted:
+        raise TestReuseError(f"{run / LEDGER_FILE}: evaluations: lists {len(entries)} test evaluation(s) but the run "
+                             f"holds test folders it does not list: {unlisted}; the ledger is not rebuilt, nothing "
+                             "was run or changed")
     for e in entries:
         if e.get("finished") is None and e.get("arm") == arm and e.get("step") == step:
             return e
-    limit = int(ledger.get("limit", TEST_LIMIT))
+    limit = TEST_LIMIT  # the code's, not the file's: an edited limit does not raise it
     if len(entries) >= limit and not allow_test_reuse:
         done = "; ".join(f"#{e['n']} {e['arm']} step {e['step']} ({e['folder']})" for e in entries)
         raise TestReuseError(f"{run / LEDGER_FILE}: evaluations: this run has had {len(entries)} test evaluation(s) "
@@ -194,13 +201,12 @@ def open_test_evaluation(run: str | Path, arm: str, step: int, allow_test_reuse:
     resumed = check_test_allowed(run, arm, step, allow_test_reuse)
     if resumed is not None:
         return resumed, run / resumed["folder"]
-    ledger = read_ledger(run)
-    entries, limit = ledger["evaluations"], int(ledger.get("limit", TEST_LIMIT))
+    entries = read_ledger(run)["evaluations"]
     n = len(entries) + 1
     folder = f"eval/test/{arm}/{n:02d}-step-{step:08d}"
     entry = {"n": n, "arm": arm, "step": step, "folder": folder, "allow_test_reuse": bool(allow_test_reuse),
              "started": provenance(), "finished": None, "results": None}
-    atomic_write_json(run / LEDGER_FILE, {"limit": limit, "evaluations": [*entries, entry]})
+    atomic_write_json(run / LEDGER_FILE, {"limit": TEST_LIMIT, "evaluations": [*entries, entry]})
     return entry, run / folder
 
 
