@@ -60,6 +60,8 @@ IMPLIED_BY_ABSENCE: dict[str, Any] = {
     "policy.expert.visual_standardize": False, "policy.expert.visual_std_floor": 0.1,
     # 12-25 (27a0423): language classifier-free guidance
     "policy.loss.instruction_dropout": 0.0, "policy.expert.guidance_scale": 1.0,
+    # 12-25: stage 2 on another run's frozen world model (level 3)
+    "train.world_from": None,
 }
 
 

@@ -65,6 +65,10 @@ def register(sub) -> None:
                         "load it; raw: the trained weights; ema: the average or an error")
     h.add_argument("--json-out", help="write the report here (atomically) as well as to stdout")
     h.set_defaults(func=health)
+    w = own.add_parser("world-digest", help="the sha256 of a checkpoint's world model (teacher + decoder D), for "
+                                            "stage2.world_from.digest: train another backbone on it, frozen")
+    w.add_argument("checkpoint", help="a stage-1 or stage-2 checkpoint folder")
+    w.set_defaults(func=world_digest_cmd)
     x = own.add_parser("index", help="generate INDEX.md and INDEX.json of a results folder (one row per evaluation)")
     x.add_argument("root", nargs="?", default="results/learn", help="the results folder (default results/learn)")
     x.set_defaults(func=index)
@@ -78,6 +82,16 @@ def register(sub) -> None:
     sp.add_argument("--out", default=None, help="write the spec here (atomically) as well as to stdout")
     sp.set_defaults(func=split_spec_cmd)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def world_digest_cmd(args) -> int:
+    from wamcore.train.checkpoint import open_checkpoint
+    from wamcore.train.stages import world_digest
+
+    ckpt = open_checkpoint(args.checkpoint)
+    digest = world_digest(ckpt.weights())
+    print(f"{digest}  {ckpt.path} ({ckpt.kind}, step {ckpt.step})")
+    return 0
 
 
 def run(args) -> int:

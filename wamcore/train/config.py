@@ -134,6 +134,16 @@ class TrackerSpec(StrictModel):
     dir: str | None = None
 
 
+class FrozenWorldSpec(StrictModel):
+    """Stage 2 with another run's latent world model, frozen: the paper's third level of
+    portability (one decoder D shared across backbone families)."""
+
+    #: a stage-1 or stage-2 checkpoint folder holding world.* (teacher, decoder, state head)
+    checkpoint: str
+    #: sha256 of its world.* tensors (:func:`wamcore.train.stages.world_digest`); another D is refused
+    digest: str = Field(pattern=r"^sha256:[0-9a-f]{64}$")
+
+
 class TrainSpec(StrictModel):
     steps: PositiveInt = 1000
     #: global batch (split evenly across ranks)
@@ -151,6 +161,9 @@ class TrainSpec(StrictModel):
     init_from: str | None = None
     #: stage 2 without init_from: distil against a random frozen teacher on purpose (else an error)
     allow_random_teacher: bool = False
+    #: stage 2: the world model (teacher and decoder D) of another run, loaded and kept frozen
+    #: (policy.freeze.groups.decoder must be "frozen"); instead of init_from
+    world_from: FrozenWorldSpec | None = None
     #: resume even though this config differs from the checkpoint's (the change is logged in
     #: config_changes.jsonl); otherwise such a resume is an error naming the fields
     allow_config_change: bool = False
@@ -185,6 +198,18 @@ class RunConfig(StrictModel):
         if self.stage1 is not None and self.stage1.augment.enabled:
             raise ValueError(f"stage1.augment={self.stage1.augment.model_dump()}: stage 1 has no image augmentation "
                              "(it trains on frozen DINOv3 features); remove it, or set stage2.augment")
+        if self.stage1 is not None and self.stage1.world_from is not None:
+            raise ValueError("stage1.world_from: stage 1 learns the world model; a frozen one is loaded in stage 2 "
+                             "(stage2.world_from)")
+        s2 = self.stage2
+        if s2 is not None and s2.world_from is not None:
+            if s2.init_from:
+                raise ValueError(f"stage2.world_from and stage2.init_from both name a world model "
+                                 f"({s2.world_from.checkpoint!r}, {s2.init_from!r}); give one")
+            if self.policy.freeze.groups.get("decoder") != "frozen":
+                raise ValueError(f"stage2.world_from loads a frozen decoder D, but policy.freeze.groups.decoder is "
+                                 f"{self.policy.freeze.groups.get('decoder', self.policy.freeze.default)!r}: the "
+                                 "optimiser would update it; set policy.freeze.groups.decoder: frozen")
         if self.stage1 is not None and self.stage1.ema.enabled:
             raise ValueError(f"stage1.ema.decay={self.stage1.ema.decay}: stage 1 keeps no moving average (stage 2 "
                              "starts from its raw weights); remove stage1.ema, or set stage2.ema.decay")

@@ -351,6 +351,66 @@ def load_stage1_world(policy: WorldActionPolicy, path: str | Path) -> None:
                                   "from this policy's vision encoder")
 
 
+def world_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """sha256 over the world model's tensors (``world.*``: teacher, decoder, state head), by
+    name, dtype, shape and bytes: which D a frozen-decoder run (``stage2.world_from``) reads."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(k for k in tensors if k.startswith("world.")):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return "sha256:" + h.hexdigest()
+
+
+#: what a world model's feature space and latent are made of: a frozen D must match each
+FROZEN_WORLD_FIELDS = ("world.latent_dim", "world.feature_dim", "world.num_tokens", "vision")
+
+
+def load_frozen_world(policy: WorldActionPolicy, source, delta: int) -> None:
+    """Load ``source`` (stage2.world_from) into ``policy.world`` and freeze it. Refused, naming the
+    field: a checkpoint without a world model, another digest, another latent size, feature space
+    (DINOv3 preset and input size, checked down to the encoder's weights) or Δ."""
+    where = "stage2.world_from"
+    ckpt = open_checkpoint(source.checkpoint)
+    if ckpt.kind not in ("stage1", "stage2"):
+        raise CheckpointError(f"{where}.checkpoint {source.checkpoint}: a {ckpt.kind} checkpoint; expected a stage-1 "
+                              "or stage-2 one (a deploy export keeps no teacher)")
+    tensors = ckpt.weights()
+    got = world_digest(tensors)
+    if got != source.digest:
+        raise CheckpointError(f"{where}.digest: {source.checkpoint} holds the world model {got}, the config names "
+                              f"{source.digest}")
+    src = ckpt.policy_config
+    for field in FROZEN_WORLD_FIELDS:
+        top, _, sub = field.partition(".")
+        spec = getattr(policy.config, top)
+        try:  # through the spec, so a field added since the checkpoint was written reads as its default
+            their_spec = type(spec).model_validate(src.get(top, {}))
+        except ValueError as e:
+            raise CheckpointError(f"{where}: {ckpt.path / 'config.json'}: policy.{top} is not a valid "
+                                  f"{type(spec).__name__}: {e}") from e
+        a, b = (getattr(spec, sub), getattr(their_spec, sub)) if sub else (spec.model_dump(mode="json"),
+                                                                           their_spec.model_dump(mode="json"))
+        if a != b:
+            raise CheckpointError(f"{where}: policy.{field} is {a!r} here, the frozen world model of "
+                                  f"{source.checkpoint} was trained with {b!r}")
+    their_delta = (ckpt.meta.get("data") or {}).get("delta")
+    if their_delta is not None and int(their_delta) != int(delta):
+        raise CheckpointError(f"{where}: data.delta is {delta} here, the frozen world model of {source.checkpoint} "
+                              f"predicts h_(t+{their_delta})")
+    own = policy.encoder.state_dict()
+    for k, v in own.items():
+        if not torch.equal(tensors.get("encoder." + k, torch.empty(0)), v):
+            raise CheckpointError(f"{where}: encoder weight {'encoder.' + k!r} of {source.checkpoint} differs from "
+                                  "this policy's vision encoder: the decoder was trained in another feature space")
+    load_into(policy.world, {k: v for k, v in tensors.items() if k.startswith("world.")},
+              ckpt.path / "model.safetensors", prefix="world.")
+    if world_digest({f"world.{k}": v for k, v in policy.world.state_dict().items()}) != source.digest:
+        raise CheckpointError(f"{where}: the loaded world model does not reproduce {source.digest}")
+
+
 def shift_images(images: torch.Tensor, offsets: torch.Tensor, pad: int) -> torch.Tensor:
     """Each (H, W, 3) uint8 image padded by ``pad`` pixels (edge replicated) and cropped back at
     its (dy, dx) offset in [0, 2 pad]: the content moves by (pad - dy, pad - dx) pixels."""
@@ -419,7 +479,7 @@ class Stage2Runner:
         self.observation: ObservationSpec | None = None
 
     def build(self, run: RunConfig, spec: TrainSpec) -> nn.Module:
-        if not spec.init_from and not spec.allow_random_teacher:
+        if not spec.init_from and not spec.allow_random_teacher and spec.world_from is None:
             raise ConfigError("stage2.init_from is not set: stage 2 distils against the stage-1 teacher, so give "
                               "the stage-1 checkpoint folder there (or set stage2.allow_random_teacher: true to "
                               "train against a randomly initialised frozen teacher on purpose)")
@@ -438,7 +498,15 @@ class Stage2Runner:
                                   f"half the smallest image side ({small} px, data.image_size / the cameras)")
         if spec.init_from:
             load_stage1_world(policy, spec.init_from)
+        if spec.world_from is not None:
+            load_frozen_world(policy, spec.world_from, run.data.delta)
         self.param_counts = policy.apply_freeze()
+        if spec.world_from is not None:  # a freeze rule may reopen what the group closed: refused before step 1
+            open_ = [n for n, p in policy.world.decoder.named_parameters() if p.requires_grad]
+            if open_:
+                raise ConfigError(f"stage2.world_from: the frozen decoder D would be updated (policy.freeze leaves "
+                                  f"{['world.decoder.' + n for n in open_[:3]]}{' ...' if len(open_) > 3 else ''} "
+                                  "trainable); freeze it")
         policy.normalizer = dataset_normalizer(run.policy, ds, split_episodes(ds, run.data.val_episodes)[0])
         views = dict(self.observation.views)
         a = run.policy.action
