@@ -33,13 +33,26 @@ IMAGE_MEAN = (0.45, 0.5, 0.55)
 IMAGE_STD = (0.25, 0.3, 0.35)
 
 
+#: SmolVLM's chat template (the hub checkpoint's), so the contract builds the reference
+#: prompt from the tiny checkpoint's own files
+CHAT_TEMPLATE = (
+    "<|im_start|>{% for message in messages %}{{message['role'] | capitalize}}"
+    "{% if message['content'][0]['type'] == 'image' %}{{':'}}{% else %}{{': '}}{% endif %}"
+    "{% for line in message['content'] %}{% if line['type'] == 'text' %}{{line['text']}}"
+    "{% elif line['type'] == 'image' %}{{ '<image>' }}{% endif %}{% endfor %}<end_of_utterance>\n{% endfor %}"
+    "{% if add_generation_prompt %}{{ 'Assistant:' }}{% endif %}"
+)
+
+
 def tiny_tokenizer():
     """Byte-level BPE without merges: ids 0..5 are the special tokens, then the 256 byte
     symbols in sorted order. There are no spare ids: the tiny vocabulary has exactly
     ``len(tokenizer)`` rows, so the adapter must grow it for its placeholders."""
     from wamcore.backbone.tokenizer import build_byte_tokenizer
 
-    return build_byte_tokenizer(SPECIAL_TOKENS, pad_token=PAD_TOKEN)
+    tok = build_byte_tokenizer(SPECIAL_TOKENS, pad_token=PAD_TOKEN)
+    tok.chat_template = CHAT_TEMPLATE
+    return tok
 
 
 def tiny_image_processor():
