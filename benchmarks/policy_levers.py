@@ -18,7 +18,8 @@ nothing more), and the exact McNemar test against the base row on the paired key
 keys, so it gets no test against the base, and ``"vs": NAME`` tests it against that row instead),
 and, where a row names one, the open-loop action error of ``wamcore learn open-loop --json-out``
 over the mean-action baseline's. Writes ``levers.json`` and ``levers.md`` into ``--out`` and
-prints the table.
+prints the table. ``--split val``: every row must be evaluated on a validation split (its eval
+spec's ``split`` starts with ``val``; docs/protocol.md), or the table is refused naming the row.
 """
 
 from __future__ import annotations
@@ -50,7 +51,10 @@ def _row(row: dict, base_eval: str | None, evals: dict[str, str]) -> dict:
         if missing:
             raise SystemExit(f"{row['timings']}: no timing {missing} (has {sorted(t)})")
         cost = round(sum(t[k] for k in row.get("cost", [])), 1)
-    out = {"name": row["name"], "what": row.get("what", ""), "eval": str(folder),
+    from wamcore.eval.results import read_spec
+
+    split = read_spec(folder).split
+    out = {"name": row["name"], "what": row.get("what", ""), "eval": str(folder), "split": split,
            "suites": {k: {"successes": v[0], "episodes": v[1]} for k, v in suites.items()},
            "cost_s": cost, "same_training_as": row.get("same_training_as"), "paired": row.get("paired", True)}
     if row.get("open_loop"):  # wamcore learn open-loop --json-out: error over the mean-action baseline's
@@ -68,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("levers", type=Path)
     p.add_argument("--out", type=Path)
+    p.add_argument("--split", help="every row's eval spec must have a split starting with this (val)")
     args = p.parse_args(argv)
     spec = json.loads(args.levers.read_text())
     rows = spec["rows"]
@@ -78,6 +83,11 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         raise SystemExit(f"{args.levers}: 'vs' names no row: {unknown}")
     table = [_row(r, base_eval, evals) for r in rows]
+    if args.split:  # issue 39: every choice on val; a row on the test keys would be a choice made on test
+        off = [f"{t['name']} ({t['eval']}: split {t['split']!r})" for t in table
+               if not (t["split"] or "").startswith(args.split)]
+        if off:
+            raise SystemExit(f"{args.levers}: rows not evaluated on a {args.split!r} split: {off}")
     suites = sorted({s for t in table for s in t["suites"]})
     head = (["lever", "what"] + suites + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
              "open-loop error / mean-action's (translation, rotation, gripper)"])

@@ -407,3 +407,26 @@ def test_the_test_checkpoint_and_the_draw_are_pinned_from_the_first_call(tmp_pat
     with pytest.raises(ConfigError, match=r"size.draw 0 -> 1"):
         run_recipe(out, with_draw(size, 1), steps=("test",), progress=False)
     assert json.loads((out / "recipe.json").read_text())["size"]["test_checkpoint"] == 4
+
+
+def test_the_lever_table_refuses_a_row_off_the_validation_split(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("policy_levers", ROOT / "benchmarks" / "policy_levers.py")
+    levers = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(levers)
+    val = val_spec(ROAM, ROAM.val[0]).model_copy(update={"trials_per_task": 2})
+    _folder(tmp_path / "base", val, {"libero_object": [1, 0]}, {"name": "p"})
+    _folder(tmp_path / "lever", val, {"libero_object": [1, 1]}, {"name": "p"})
+    _folder(tmp_path / "on_test", make_test_spec(ROAM).model_copy(update={"trials_per_task": 2}),
+            {"libero_object": [1, 1], "libero_object_swap": [1, 1]}, {"name": "p"})
+    rows = [{"name": "base", "eval": str(tmp_path / "base")}, {"name": "lever", "eval": str(tmp_path / "lever")}]
+    table = tmp_path / "levers.json"
+    table.write_text(json.dumps({"base": "base", "rows": rows}))
+    assert levers.main([str(table), "--split", "val", "--out", str(tmp_path / "out")]) == 0
+    got = json.loads((tmp_path / "out" / "levers.json").read_text())["rows"]
+    assert [r["split"] for r in got] == ["val_train", "val_train"] and "1 / 2" in capsys.readouterr().out
+    table.write_text(json.dumps({"base": "base", "rows": [*rows, {"name": "t", "eval": str(tmp_path / "on_test"),
+                                                                  "paired": False}]}))
+    with pytest.raises(SystemExit, match=r"rows not evaluated on a 'val' split: .*t \(.*split 'test'\)"):
+        levers.main([str(table), "--split", "val"])
