@@ -20,6 +20,7 @@ from wamcore.adapter import (
 )
 from wamcore.contract import ContractSubject, ContractViolation, run_clause
 from wamcore_qwen3vl.adapter import Qwen3VLAdapter
+from wamcore_smolvlm.adapter import SmolVLMAdapter
 
 
 # --------------------------------------------------------------------------- global state, every build path
@@ -325,6 +326,16 @@ class LeavesOutChatRoles(Qwen3VLAdapter):
         return ReferencePrompt(text=texts, images=prompt.images, kwargs=prompt.kwargs)
 
 
+class SmolPositionsFromOne(SmolVLMAdapter):
+    """Counts 1-D positions from 1: rotary attention sees only differences, so no output
+    moves and only clause 20 can tell."""
+
+    def prepare(self, batch):
+        p = super().prepare(batch)
+        p.model_kwargs["position_ids"] = p.model_kwargs["position_ids"] + 1
+        return p
+
+
 class ZeroPositionTable(Qwen3VLAdapter):
     """Keeps the vision tower's position table zero-initialised in the tiny preset (as some
     models' own _init_weights leave it), so the image grid never reaches the model."""
@@ -340,7 +351,7 @@ MUTANTS = (GlobalRNGAlignment, SetsThreadsOnce, SeedsOnFolderBuild, TokenizerInA
            KeepsPreparedOnSelf, SkipsMaskInTrain, ScalesLatentGradient, DetachesWristFeatures, HardCodedImageBudget,
            IgnoresQueryOrder, BlankKeepsPrevious, ParameterFreeAlignment, FrameCache,
            ViewsBySet, SquareBeforeTiling, DropsStopWords, ZeroPositionTable, LeavesOutChatRoles,
-           ViewsInCompletionOrder)
+           ViewsInCompletionOrder, SmolPositionsFromOne)
 for cls in MUTANTS:
     cls.name = f"{cls.__mro__[1].name.split('-')[0]}-{cls.__name__}"
 
@@ -368,6 +379,7 @@ CASES = [
     (DropsStopWords, "reference_inputs", 17, "does not contain its instruction"),
     (DropsStopWords, "model_inputs", 20, "does not contain its instruction"),
     (ZeroPositionTable, "query_influence", 2, "'visual.pos_embed.weight' is zero everywhere"),
+    (SmolPositionsFromOne, "model_inputs", 20, "On this 1-D RoPE model a constant offset (+1) changes no output"),
     (LeavesOutChatRoles, "reference_inputs", 17, "is not the checkpoint's chat template rendered"),
 ]
 

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import random
 import warnings
 from typing import Any
 
-import numpy as np
 import torch
 from hypothesis import given, note
 from hypothesis import strategies as st
