@@ -176,14 +176,52 @@ class LiberoTaskEnv:
         for robot in self.env.env.robots:
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
         n = self.spec.settle_steps
+        self._lift_base = None  # the settle steps are not the policy's
         obs = self._run(lambda: self.env.set_init_state(self.init_states[trial]), render=render and n == 0)
         for i in range(n):
             obs, _, _, _ = self._run(lambda: self.env.step(self.spec.settle_action), render=render and i == n - 1)
+        self._lift_base, self._lift_max, self._lift_first, self._lift_step = self._heights(), {}, {}, 0
         return obs
 
     def step(self, action: np.ndarray, render: bool = True):
         """One control step; with on-demand rendering, camera images are in obs only if ``render``."""
-        return self._run(lambda: self.env.step(action), render=render)
+        out = self._run(lambda: self.env.step(action), render=render)
+        self._track_lift()
+        return out
+
+    # ------------------------------------------------------------------ which object was lifted
+
+    def _heights(self) -> dict[str, float]:
+        e = self.env.env
+        return {name: float(e.sim.data.body_xpos[e.obj_body_id[name]][2]) for name in e.objects_dict}
+
+    def _track_lift(self) -> None:
+        base = getattr(self, "_lift_base", None)
+        if base is None:
+            return
+        self._lift_step += 1
+        for name, z in self._heights().items():
+            rise = z - base.get(name, z)
+            if rise > self._lift_max.get(name, 0.0):
+                self._lift_max[name] = rise
+            if rise >= LIFT_HEIGHT and name not in self._lift_first:
+                self._lift_first[name] = self._lift_step
+
+    def lifted(self) -> list[str]:
+        """The movable objects raised at least ``LIFT_HEIGHT`` above where the episode started them,
+        in the order they first were (from the simulator's body positions at every step)."""
+        first = getattr(self, "_lift_first", {})
+        return sorted(first, key=lambda n: (first[n], n))
+
+    def max_rise(self) -> dict[str, float]:
+        """Each movable object's largest height above its start during the episode (m)."""
+        return {n: round(v, 4) for n, v in sorted(getattr(self, "_lift_max", {}).items())}
+
+    def goal_objects(self) -> list[str]:
+        """The movable objects the task's goal predicates name (BDDL ``goal_state``)."""
+        e = self.env.env
+        names = [str(t) for g in e.parsed_problem["goal_state"] for t in list(g)[1:]]
+        return [n for n in dict.fromkeys(names) if n in e.objects_dict]
 
     def sim_state(self) -> np.ndarray:
         """The flattened MuJoCo state (time, qpos, qvel)."""
@@ -194,6 +232,11 @@ class LiberoTaskEnv:
             self.env.close()
         except Exception:  # teardown of EGL contexts can fail at exit; nothing to save
             pass
+
+
+#: an object counts as lifted once it is this far (m) above where the episode started it: clear of
+#: the table and of the basket's rim wobble, below any carry height of the scripted policy
+LIFT_HEIGHT = 0.05
 
 
 def state_digest(state: np.ndarray) -> str:

@@ -336,7 +336,9 @@ def run_eval(
                         ep = _recorded(w.job, payload, _policy_status(status_fn, w.job.episode_id))
                         observer(ep)
                         extra = {"first_success_step": ep.first_success_step, "policy_status": ep.policy_status}
-                    extra = {**(extra or {}), "state_sha256": payload["state_sha256"]}
+                    extra = {**(extra or {}), "state_sha256": payload["state_sha256"],
+                             # which objects left the table: adherence when the instruction names another
+                             "lifted": payload.get("lifted", []), "goal_objects": payload.get("goal_objects", [])}
                     record(w.job, payload["success"], payload["steps"], None, extra)
                     w.job = None
                 else:

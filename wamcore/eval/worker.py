@@ -134,7 +134,8 @@ def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwarg
         if video_dir is not None and frames:
             write_mp4(os.path.join(video_dir, video_name(job["suite"], job["task"], job["episode"])), frames,
                       fps=CONTROL_HZ // video_every)
-        out = {"success": success, "steps": step, "state_sha256": state_digest(env.sim_state())}
+        out = {"success": success, "steps": step, "state_sha256": state_digest(env.sim_state()),
+               "lifted": env.lifted(), "goal_objects": env.goal_objects()}
         if record_steps:
             out["frames"] = take_frames()
             out["success_step"] = first_success

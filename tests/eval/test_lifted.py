@@ -1,0 +1,32 @@
+"""Every episode record says which objects left the table (from the simulator), beside the
+objects the task's goal names: on libero_object_task, adherence (the named object lifted) and
+collapse (the scene's usual target lifted) are read off these two fields."""
+
+from wamcore.eval.policies import ZeroPolicy
+from wamcore.eval.results import read_records
+from wamcore.eval.runner import run_eval
+from wamcore.eval.spec import EvalSpec, SuiteSpec
+from wamcore.scripted.policy import make_scripted_policy
+
+
+def _spec(max_steps=280):
+    return EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=(0,), max_steps=max_steps),
+                            SuiteSpec(name="libero_object_task", tasks=(0,), max_steps=max_steps)),
+                    trials_per_task=1, render_cameras=False, hard_reset=False)
+
+
+def test_the_scripted_expert_lifts_what_the_goal_names(tmp_path):
+    run_eval(make_scripted_policy(), _spec(), tmp_path / "expert", progress=False)
+    recs = {r["suite"]: r for r in read_records(tmp_path / "expert")}
+    soup, cheese = recs["libero_object"], recs["libero_object_task"]
+    assert soup["success"] and soup["goal_objects"] == ["alphabet_soup_1"]
+    assert soup["lifted"] == ["alphabet_soup_1"]
+    # the same scene, another named object: the expert reads the goal, lifts the cream cheese
+    assert cheese["success"] and cheese["goal_objects"] == ["cream_cheese_1"]
+    assert cheese["lifted"] == ["cream_cheese_1"]
+
+
+def test_a_policy_that_never_grasps_lifts_nothing(tmp_path):
+    run_eval(ZeroPolicy(horizon=8), _spec(max_steps=24), tmp_path / "zero", progress=False)
+    for r in read_records(tmp_path / "zero"):
+        assert r["lifted"] == [] and r["goal_objects"] and not r["success"]
