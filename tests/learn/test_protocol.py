@@ -430,3 +430,43 @@ def test_the_lever_table_refuses_a_row_off_the_validation_split(tmp_path, capsys
                                                                   "paired": False}]}))
     with pytest.raises(SystemExit, match=r"rows not evaluated on a 'val' split: .*t \(.*split 'test'\)"):
         levers.main([str(table), "--split", "val"])
+
+
+def _draw(run: Path, draw: int, policy: dict, replay: dict, val: list[int], evaluations: int = 1):
+    run.mkdir(parents=True)
+    (run / "recipe.json").write_text(json.dumps({"size": with_draw(ROAM, draw).model_dump(mode="json")}))
+    spec = make_test_spec(ROAM).model_copy(update={"trials_per_task": 4})
+    for i in range(evaluations):
+        entry, folder = open_test_evaluation(run, "subgoal", 4000 - 500 * i, allow_test_reuse=True)
+        _folder(folder, spec, policy, {"name": "learn-qwen3vl"})
+        close_test_evaluation(run, entry["n"], {"suites": []})
+    _folder(run / "eval/test/replay_nearest_clean", spec.model_copy(update={"render_cameras": False}), replay,
+            {"name": "replay-nearest"})
+    _folder(run / "eval/val/val_heldout/subgoal/step-00004000", val_spec(ROAM, ROAM.val[1]).model_copy(
+        update={"trials_per_task": len(val)}), {"libero_object": val}, {"name": "learn-qwen3vl"})
+
+
+def test_draws_put_each_test_evaluation_beside_its_own_clean_replay(tmp_path, capsys):
+    from wamcore.cli.main import main
+    from wamcore.learn.draws import DrawsError, draws_table
+
+    _draw(tmp_path / "d0", 0, {"libero_object": [1, 1, 1, 1], "libero_object_swap": [1, 1, 1, 0]},
+          {"libero_object": [1, 0, 1, 0], "libero_object_swap": [0, 0, 0, 0]}, [1, 1, 0])
+    _draw(tmp_path / "d1", 1, {"libero_object": [1, 1, 0, 1], "libero_object_swap": [1, 0, 0, 0]},
+          {"libero_object": [1, 1, 1, 1], "libero_object_swap": [0, 0, 0, 1]}, [1, 0, 0], evaluations=2)
+    got = draws_table([tmp_path / "d0", tmp_path / "d1"])
+    d0, d1 = got["draws"]
+    assert d0["draw"] == 0 and d1["draw"] == 1 and d0["step"] == 4000
+    assert d0["suites"]["libero_object_swap"] == {"successes": 3, "episodes": 4, "replay": 0, "only_policy": 3,
+                                                  "only_replay": 0, "p_value": 0.25}
+    assert d1["suites"]["libero_object"]["only_replay"] == 1 and d1["test_evaluations"] == 2
+    assert got["summary"]["test/libero_object_swap"] == {"draws": 2, "mean": 0.5, "min": 0.25, "max": 0.75}
+    assert got["summary"]["val_heldout"]["mean"] == 0.5 and not got["one_test_evaluation_each"]
+    assert main(["learn", "draws", str(tmp_path / "d0"), str(tmp_path / "d1"), "--out", str(tmp_path / "t")]) == 0
+    md = capsys.readouterr().out
+    assert "one test evaluation per draw: NO" in md and "libero_object_swap: mean 50.0 %, range 25-75 %" in md
+    assert json.loads((tmp_path / "t" / "draws.json").read_text())["draws"][0]["val"] == {"val_heldout": [2, 3]}
+    (tmp_path / "d2").mkdir()
+    with pytest.raises(DrawsError, match="no finished test evaluation"):
+        draws_table([tmp_path / "d2"])
+    assert main(["learn", "draws", str(tmp_path / "d2")]) == 2

@@ -81,6 +81,12 @@ def register(sub) -> None:
     sp.add_argument("--draw", type=int, default=None, metavar="K", help="full draw K of the size (the recording's seed)")
     sp.add_argument("--out", default=None, help="write the spec here (atomically) as well as to stdout")
     sp.set_defaults(func=split_spec_cmd)
+    d = own.add_parser("draws", help="full draws side by side: each one's test evaluation against its clean "
+                                     "recording's nearest replay (exact p), its val sets, mean and range")
+    d.add_argument("runs", nargs="+", help="the draws' recipe --out folders")
+    d.add_argument("--arm", default="subgoal", choices=["subgoal", "no_subgoal"])
+    d.add_argument("--out", default=None, help="write draws.json and draws.md into this folder (atomically)")
+    d.set_defaults(func=draws)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -138,6 +144,28 @@ def split_spec_cmd(args) -> int:
     if args.out:
         atomic_write_text(args.out, text + "\n")
     print(text)
+    return 0
+
+
+def draws(args) -> int:
+    from pathlib import Path
+
+    from wamcore.errors import UsageError, WamcoreError
+    from wamcore.io import atomic_write_json, atomic_write_text
+    from wamcore.learn.draws import draws_table, render_markdown
+
+    try:
+        table = draws_table(args.runs, args.arm)
+    except WamcoreError:
+        raise
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from exc
+    md = render_markdown(table)
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        atomic_write_json(Path(args.out) / "draws.json", table)
+        atomic_write_text(Path(args.out) / "draws.md", md)
+    print(md)
     return 0
 
 
