@@ -62,6 +62,8 @@ IMPLIED_BY_ABSENCE: dict[str, Any] = {
     "policy.loss.instruction_dropout": 0.0, "policy.expert.guidance_scale": 1.0,
     # 12-25: stage 2 on another run's frozen world model (level 3)
     "train.world_from": None,
+    # 12-25: instruction variation in stage 2
+    "train.instructions.pattern": None, "train.instructions.templates": [], "train.instructions.probability": 0.0,
 }
 
 

@@ -84,6 +84,72 @@ class AugmentSpec(StrictModel):
         return self.random_shift > 0 or self.color_jitter > 0
 
 
+class InstructionVariationSpec(StrictModel):
+    """Stage-2 instruction variation: a share of the samples reads its instruction rephrased by
+    one of ``templates``, filled with the fields ``pattern`` reads off the recorded instruction
+    (LIBERO-PRO's ``_lan`` suites paraphrase every instruction). Off by default."""
+
+    #: how a recorded instruction reads, fields in braces: "pick up the {object} and place it in the {container}"
+    pattern: str | None = None
+    #: rephrasings that use every field of the pattern: "grab the {object} and put it into the {container}"
+    templates: tuple[str, ...] = ()
+    #: the share of samples rephrased (0: never)
+    probability: float = Field(default=0.0, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _complete(self) -> "InstructionVariationSpec":
+        import string
+
+        if not self.templates and self.probability == 0:
+            return self
+        if not self.templates or self.pattern is None:
+            raise ValueError("stage2.instructions: give both pattern and templates, and a probability > 0 "
+                             f"(got pattern={self.pattern!r}, {len(self.templates)} templates)")
+        if self.probability == 0:
+            raise ValueError("stage2.instructions.probability is 0: no sample would be rephrased")
+        fields = [f for _, f, _, _ in string.Formatter().parse(self.pattern) if f]
+        if not fields or len(set(fields)) != len(fields):
+            raise ValueError(f"stage2.instructions.pattern {self.pattern!r}: expected distinct named fields in braces, "
+                             "such as {object}")
+        for i, t in enumerate(self.templates):
+            try:
+                used = {f for _, f, _, _ in string.Formatter().parse(t) if f}
+            except ValueError as e:
+                raise ValueError(f"stage2.instructions.templates[{i}] {t!r}: {e}") from e
+            left = [f for f in fields if f not in used]
+            extra = sorted(used - set(fields))
+            if left or extra:
+                raise ValueError(f"stage2.instructions.templates[{i}] {t!r}: "
+                                 + (f"leaves out {['{' + f + '}' for f in left]} (the task's "
+                                    f"{' and '.join(left)}, which the instruction must keep)" if left else "")
+                                 + ("; " if left and extra else "")
+                                 + (f"uses {extra}, which the pattern does not read" if extra else ""))
+        return self
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.templates) and self.probability > 0
+
+    def fields(self, instruction: str) -> dict[str, str] | None:
+        """The pattern's fields of ``instruction`` (case and surrounding space ignored), or None."""
+        import re
+        import string
+
+        parts = []
+        for literal, field, _, _ in string.Formatter().parse(self.pattern or ""):
+            parts.append(re.escape(literal))
+            if field:
+                parts.append(f"(?P<{field}>.+?)")
+        m = re.fullmatch("".join(parts), instruction.strip(), flags=re.IGNORECASE)
+        return None if m is None else m.groupdict()
+
+    def rephrase(self, instruction: str, template: int) -> str:
+        fields = self.fields(instruction)
+        if fields is None:
+            raise ValueError(f"stage2.instructions.pattern {self.pattern!r} does not read {instruction!r}")
+        return self.templates[template].format(**fields)
+
+
 class SamplingSpec(StrictModel):
     """How often a step draws each training sample. Uniform by default; ``start_frames`` > 0 draws
     the samples at an episode's first frames ``start_weight`` times as often as the rest: where
@@ -169,6 +235,8 @@ class TrainSpec(StrictModel):
     allow_config_change: bool = False
     health: HealthSpec = HealthSpec()
     augment: AugmentSpec = AugmentSpec()
+    #: stage 2: instruction variation (paraphrase templates), saved with the run
+    instructions: InstructionVariationSpec = InstructionVariationSpec()
     sampling: SamplingSpec = SamplingSpec()
     ema: EmaSpec = EmaSpec()
     #: experiment tracking besides metrics.jsonl: any of jsonl, tensorboard, wandb (pip install 'wamcore[tracking]')
@@ -198,6 +266,9 @@ class RunConfig(StrictModel):
         if self.stage1 is not None and self.stage1.augment.enabled:
             raise ValueError(f"stage1.augment={self.stage1.augment.model_dump()}: stage 1 has no image augmentation "
                              "(it trains on frozen DINOv3 features); remove it, or set stage2.augment")
+        if self.stage1 is not None and self.stage1.instructions.enabled:
+            raise ValueError("stage1.instructions: stage 1 reads no instruction (it trains on frozen features); "
+                             "set stage2.instructions")
         if self.stage1 is not None and self.stage1.world_from is not None:
             raise ValueError("stage1.world_from: stage 1 learns the world model; a frozen one is loaded in stage 2 "
                              "(stage2.world_from)")

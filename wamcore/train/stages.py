@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from wamcore.action import flow
-from wamcore.adapter import MAIN_VIEW
+from wamcore.adapter import MAIN_VIEW, CanonicalBatch
 from wamcore.data.lerobot import DatasetError, LeRobotDataset, camera_hw
 from wamcore.data.normalize import Normalizer, check_stats_match, compute_stats
 from wamcore.data.windows import ChunkWindowDataset, DecodedFrames, FramePairDataset, WindowConfig
@@ -475,6 +475,7 @@ class Stage2Runner:
     def __init__(self):
         self._datasets: tuple[Any, Any] | None = None
         self._augment = None
+        self._instructions = None
         self.param_counts: dict | None = None
         self.observation: ObservationSpec | None = None
 
@@ -519,6 +520,12 @@ class Stage2Runner:
         self._datasets = (make(train_eps), make(val_eps) if val_eps else None)
         self._val_eps = val_eps
         self._augment = spec.augment
+        self._instructions = spec.instructions
+        if spec.instructions.enabled:  # every recorded instruction must read as the pattern says
+            unread = sorted(t for t in {ds.episode_task(e) for e in train_eps} if spec.instructions.fields(t) is None)
+            if unread:
+                raise ConfigError(f"stage2.instructions.pattern {spec.instructions.pattern!r} does not read the "
+                                  f"recorded instruction(s) {unread[:3]}")
         if run.policy.expert.visual_standardize:  # a resume then loads the saved statistics over these
             fit_visual_statistics(policy, self._datasets[0])
         return policy
@@ -561,6 +568,14 @@ class Stage2Runner:
         t = times.view(noise.global_batch, n)[noise.rank * b : (noise.rank + 1) * b].reshape(-1).to(dev)
         if aug is not None and aug.enabled:  # drawn after the flow noise: runs without it are unchanged
             s2 = augment_batch(s2, aug, noise.uniform(2), noise.uniform(2))
+        variation = self._instructions
+        if variation is not None and variation.enabled:  # drawn after the augmentation: runs without it unchanged
+            pick, which = noise.uniform(1)[:, 0], noise.uniform(1)[:, 0]
+            k = len(variation.templates)
+            s2.obs = CanonicalBatch(
+                [variation.rephrase(t, min(int(w * k), k - 1)) if p < variation.probability else t
+                 for t, p, w in zip(s2.obs.instructions, pick.tolist(), which.tolist())],
+                s2.obs.images, s2.obs.view_mask)
         drop = model.config.loss.instruction_dropout
         if drop > 0:  # drawn last, so runs without it are unchanged
             s2.obs = blank_instructions(s2.obs, noise.uniform(1)[:, 0] < drop)
