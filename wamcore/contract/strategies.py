@@ -194,12 +194,8 @@ def core_widths() -> st.SearchStrategy[int]:
 SPEC_IMAGE_SIZES = (32, 48, 64)
 
 
-def spec_image_sizes() -> st.SearchStrategy[int]:
-    return st.sampled_from(SPEC_IMAGE_SIZES)
-
-
 def query_layouts() -> st.SearchStrategy:
     """The default layout and one that changes both counts and the order (``flow_first``)."""
-    from wamcore.specs import QueryLayout
+    from wamcore.contract.clauses._base import LAYOUTS
 
-    return st.sampled_from((QueryLayout(), QueryLayout(num_latent_action=3, num_flow=5, order="flow_first")))
+    return st.sampled_from(LAYOUTS)

@@ -23,7 +23,7 @@ from wamcore.contract.clauses._base import (
     _settings,
     _violate,
 )
-from wamcore.contract.strategies import BatchRecipe, batch_recipes, core_widths, hidden_sizes
+from wamcore.contract.strategies import BatchRecipe, batch_recipes, core_widths, hidden_sizes, query_layouts
 from wamcore.specs import QueryLayout, QuerySlices
 
 
@@ -31,7 +31,7 @@ def check_shapes(subject: ContractSubject, examples: int) -> dict[str, Any]:
     views = subject.adapter_cls.supported_views
 
     @_settings(examples)
-    @given(recipe=batch_recipes(views), layout=st.sampled_from(LAYOUTS))
+    @given(recipe=batch_recipes(views), layout=query_layouts())
     def prop(recipe: BatchRecipe, layout: QueryLayout) -> None:
         _drawn_one()
         note(f"{recipe!r}, {layout!r}")
