@@ -26,6 +26,7 @@ from wamcore.serve import PolicyServer, RemotePolicy  # noqa: E402
 from wamcore.serve.client import RemotePolicyError  # noqa: E402
 from wamcore.serve.codec import pack, unpack  # noqa: E402
 from wamcore.serve.openpi import OpenpiLayout  # noqa: E402
+from openpi_helpers import batch_of, libero_obs  # noqa: E402
 
 DTYPES = st.sampled_from(["uint8", "int16", "int32", "int64", "float16", "float32", "float64", "bool"])
 ARRAYS = DTYPES.flatmap(lambda dt: hnp.arrays(dt, hnp.array_shapes(min_dims=0, max_dims=3, min_side=0, max_side=4)))
@@ -57,17 +58,7 @@ def test_codec_is_openpis_byte_for_byte(value):
     assert _same(msg, msgpack_numpy.unpackb(pack(msg)))
 
 
-def _obs(rng, size=32, prompt="put the bowl on the plate"):
-    return {"observation/image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-            "observation/wrist_image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-            "observation/state": rng.standard_normal(8).astype(np.float32), "prompt": prompt}
-
-
-def _batch(obs: dict, episode: str, step: int) -> ObservationBatch:
-    return ObservationBatch(instructions=[obs["prompt"]],
-                            images={"main": np.stack([obs["observation/image"]]),
-                                    "wrist": np.stack([obs["observation/wrist_image"]])},
-                            state=np.stack([obs["observation/state"]]), episode_ids=[episode], steps=np.array([step]))
+_obs, _batch = libero_obs, batch_of
 
 
 @pytest.fixture(scope="module")

@@ -25,22 +25,13 @@ from wamcore.protocol import ObservationBatch  # noqa: E402
 from wamcore.serve import PolicyServer, RemotePolicy  # noqa: E402
 from wamcore.serve.client import RemotePolicyError  # noqa: E402
 from wamcore.serve.openpi import OpenpiLayout  # noqa: E402
+from openpi_helpers import batch_of, libero_obs  # noqa: E402
 
 N = 3  # actions the client executes per chunk (openpi's LIBERO example: 5)
 ENSEMBLING = {"chunk_ensemble": 0.5, "sample_temperature": 1.0}  # noise on: the episode ids matter too
 
 
-def _obs(rng, size=32):
-    return {"observation/image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-            "observation/wrist_image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-            "observation/state": rng.standard_normal(8).astype(np.float32), "prompt": "put the bowl on the plate"}
-
-
-def _batch(obs: dict, episode: str, step: int) -> ObservationBatch:
-    return ObservationBatch(instructions=[obs["prompt"]],
-                            images={"main": np.stack([obs["observation/image"]]),
-                                    "wrist": np.stack([obs["observation/wrist_image"]])},
-                            state=np.stack([obs["observation/state"]]), episode_ids=[episode], steps=np.array([step]))
+_obs, _batch = libero_obs, batch_of
 
 
 @pytest.fixture(scope="module")

@@ -290,6 +290,18 @@ class FlowDiTExpert(nn.Module):
 
     # ------------------------------------------------------------------ inference
 
+    def _start(self, context: torch.Tensor, noise: torch.Tensor | None, generator: torch.Generator | None,
+               steps: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The integration grid and the starting point: ``noise`` (drawn if None) at the sampling temperature."""
+        s = self.spec
+        b = context.shape[0]
+        if noise is None:
+            noise = torch.randn((b, s.horizon, s.action_dim), generator=generator, device=context.device)
+        elif tuple(noise.shape) != (b, s.horizon, s.action_dim):
+            raise ValueError(f"noise must have shape ({b}, {s.horizon}, {s.action_dim}), got {tuple(noise.shape)}")
+        grid = flow.time_grid(steps or s.num_integration_steps, s.noise_at, device=context.device)
+        return grid, (noise.float() * s.sample_temperature if s.sample_temperature != 1.0 else noise.float())
+
     def sample(
         self,
         context: torch.Tensor,
@@ -302,15 +314,7 @@ class FlowDiTExpert(nn.Module):
         context_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Integrate from Gaussian noise to a normalised action chunk (B, H, d_a), float32."""
-        s = self.spec
-        steps = steps or s.num_integration_steps
-        b = context.shape[0]
-        if noise is None:
-            noise = torch.randn((b, s.horizon, s.action_dim), generator=generator, device=context.device)
-        elif tuple(noise.shape) != (b, s.horizon, s.action_dim):
-            raise ValueError(f"noise must have shape ({b}, {s.horizon}, {s.action_dim}), got {tuple(noise.shape)}")
-        grid = flow.time_grid(steps, s.noise_at, device=context.device)
-        noise = noise.float() * s.sample_temperature if s.sample_temperature != 1.0 else noise.float()
+        grid, noise = self._start(context, noise, generator, steps)
         if fast:
             with torch.inference_mode():
                 cache = self.prepare_condition(context, visual, state, context_mask)
@@ -338,16 +342,8 @@ class FlowDiTExpert(nn.Module):
     ) -> torch.Tensor:
         """Classifier-free guidance: every Euler step moves along v_u + scale (v_c - v_u), v_c and
         v_u the velocities under the (context, visual) pairs ``cond`` and ``uncond``."""
-        s = self.spec
-        steps = steps or s.num_integration_steps
         (ctx_c, vis_c), (ctx_u, vis_u) = cond, uncond
-        b = ctx_c.shape[0]
-        if noise is None:
-            noise = torch.randn((b, s.horizon, s.action_dim), generator=generator, device=ctx_c.device)
-        elif tuple(noise.shape) != (b, s.horizon, s.action_dim):
-            raise ValueError(f"noise must have shape ({b}, {s.horizon}, {s.action_dim}), got {tuple(noise.shape)}")
-        grid = flow.time_grid(steps, s.noise_at, device=ctx_c.device)
-        noise = noise.float() * s.sample_temperature if s.sample_temperature != 1.0 else noise.float()
+        grid, noise = self._start(ctx_c, noise, generator, steps)
 
         def mix(v_c: torch.Tensor, v_u: torch.Tensor) -> torch.Tensor:
             return v_u + scale * (v_c - v_u)

@@ -23,23 +23,11 @@ def register(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--report", action="store_true",
                    help="at the end, write the rollout report (one HTML page) to OUT/report/index.html")
-    learned = p.add_argument_group("a checkpoint or export --policy")
-    learned.add_argument("--weights", choices=["auto", "raw", "ema"], default="auto",
-                         help="a checkpoint's raw weights or their moving average (train.ema); auto: the average "
-                              "where the checkpoint has one")
-    learned.add_argument("--sample-temperature", type=float, metavar="T",
-                         help="scale of the flow expert's starting noise (0: deterministic chunks); default: saved")
-    learned.add_argument("--chunk-ensemble", type=float, metavar="W",
-                         help="blend each replan with the previous chunk's overlap, weight W in [0, 1); default: saved")
-    learned.add_argument("--guidance-scale", type=float, metavar="S",
-                         help="language classifier-free guidance v_u + S (v_c - v_u) (1: off; needs a policy "
-                              "trained with loss.instruction_dropout > 0); default: saved")
-    from wamcore.cli.flags import add_trust_remote_code
+    from wamcore.cli.flags import add_learned_policy_args
     from wamcore.overrides import add_set_arg
     from wamcore.serve.openpi import add_layout_args
 
-    add_trust_remote_code(learned)
-
+    add_learned_policy_args(p)
     add_set_arg(p)  # fields of the eval spec (trials_per_task=5, suites.0.tasks=[0,1])
     key = p.add_mutually_exclusive_group()
     key.add_argument("--api-key-file", metavar="FILE",
@@ -68,6 +56,7 @@ def build_spec(args):
 def run(args) -> int:
     from pydantic import ValidationError
 
+    from wamcore.cli.flags import inference_from_args
     from wamcore.errors import UsageError
     from wamcore.eval.keys import parse_shard
     from wamcore.eval.policies import resolve_policy
@@ -78,8 +67,7 @@ def run(args) -> int:
         spec = build_spec(args)
         shard = parse_shard(args.shard)
         if args.policy_url:
-            if args.weights != "auto" or any(v is not None for v in (args.sample_temperature, args.chunk_ensemble,
-                                                                      args.guidance_scale)):
+            if args.weights != "auto" or inference_from_args(args):
                 raise ValueError("--weights, --sample-temperature, --chunk-ensemble and --guidance-scale apply to a "
                                  "--policy folder; "
                                  "a --policy-url server samples as it was started")
@@ -94,9 +82,7 @@ def run(args) -> int:
             info = {"policy": "remote", "url": args.policy_url, "name": policy.metadata().get("name"),
                     "server": policy.reported()}
         else:
-            inference = {k: v for k, v in (("sample_temperature", args.sample_temperature),
-                                           ("chunk_ensemble", args.chunk_ensemble),
-                                           ("guidance_scale", args.guidance_scale)) if v is not None}
+            inference = inference_from_args(args)
             policy = resolve_policy(args.policy, horizon=spec.actions_per_chunk, revision=args.revision,
                                     weights=args.weights, inference=inference,
                                     trust_remote_code=args.trust_remote_code)

@@ -31,19 +31,9 @@ def register(sub) -> None:
     p.add_argument("--image-resize", choices=IMAGE_RESIZES, default=IMAGE_RESIZE,
                    help="openpi requests' images of another size than the policy's: resized as the evaluation "
                         "does (default %(default)s), or none (refused)")
-    learned = p.add_argument_group("a checkpoint or export --policy")
-    learned.add_argument("--weights", choices=["auto", "raw", "ema"], default="auto",
-                         help="a checkpoint's raw weights or their moving average (auto: the average where kept)")
-    learned.add_argument("--sample-temperature", type=float, metavar="T",
-                         help="scale of the flow expert's starting noise (0: deterministic chunks); default: saved")
-    learned.add_argument("--chunk-ensemble", type=float, metavar="W",
-                         help="blend each replan with the previous chunk's overlap, weight W in [0, 1); default: saved")
-    learned.add_argument("--guidance-scale", type=float, metavar="S",
-                         help="language classifier-free guidance v_u + S (v_c - v_u) (1: off; needs a policy "
-                              "trained with loss.instruction_dropout > 0); default: saved")
-    from wamcore.cli.flags import add_trust_remote_code
+    from wamcore.cli.flags import add_learned_policy_args
 
-    add_trust_remote_code(learned)
+    add_learned_policy_args(p)
     add_layout_args(p)
     p.set_defaults(func=run)
 
@@ -51,6 +41,7 @@ def register(sub) -> None:
 def run(args) -> int:
     import logging
 
+    from wamcore.cli.flags import inference_from_args
     from wamcore.errors import UsageError
     from wamcore.eval.policies import resolve_policy
     from wamcore.serve.openpi import layout_from_args
@@ -66,9 +57,7 @@ def run(args) -> int:
         if args.replan_steps is not None and args.replan_steps < 1:
             raise ValueError(f"--replan-steps {args.replan_steps}: expected a positive number of actions")
         layout = layout_from_args(args)
-        inference = {k: v for k, v in (("sample_temperature", args.sample_temperature),
-                                       ("chunk_ensemble", args.chunk_ensemble),
-                                           ("guidance_scale", args.guidance_scale)) if v is not None}
+        inference = inference_from_args(args)
         policy = resolve_policy(args.policy, horizon=args.horizon, revision=args.revision, weights=args.weights,
                                 inference=inference, trust_remote_code=args.trust_remote_code)
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
