@@ -146,7 +146,9 @@ def test_remote_policy_with_video(tmp_path):
     with av.open(str(out / "videos" / "libero_object_task00_ep000.mp4")) as c:
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     assert len(frames) == 9 and frames[0].shape == (64, 128, 3)  # first obs + 8 steps; main | wrist
-    assert json.loads((out / "policy.json").read_text()) == {"policy": "remote", "url": server.url, "name": "zero"}
+    saved = json.loads((out / "policy.json").read_text())
+    assert {k: v for k, v in saved.items() if k != "server"} == {"policy": "remote", "url": server.url, "name": "zero"}
+    assert saved["server"]["name"] == "zero" and saved["server"]["wamcore/server"]["protocol"] == "openpi"
 
 
 @pytest.mark.parametrize("suite,task,expected", [

@@ -215,6 +215,11 @@ def test_a_local_export_folder_runs_no_remote_code_unless_the_user_asks(named_ba
     """The same export given as a folder (a downloaded copy, the hub cache's snapshot path) builds
     its backbone with trust_remote_code off as a hub id does, whatever its config says; only the
     explicit argument (the commands' --trust-remote-code) turns it on."""
+    from transformers import Qwen3VLConfig
+
+    # the remote code honoured at the end registers its class (Qwen3VLConfig itself) for AutoConfig,
+    # a class attribute every later save_pretrained of a Qwen3-VL model would read: restored after
+    monkeypatch.setattr(Qwen3VLConfig, "_auto_class", Qwen3VLConfig._auto_class)
     from wamcore.eval.policies import resolve_policy
     from wamcore.export.export import load_source
     from wamcore.export.loader import load_training_policy
