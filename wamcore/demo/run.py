@@ -83,8 +83,8 @@ def _eval_spec(size: DemoSize):
 
 
 #: the README section the report points to (tests/demo checks that it exists)
-LEARN_SECTION = ("Train a policy on a CPU: 47/50 on libero_object and 49/50 on swap, where blind replay gets "
-                 "37/50 and 0/50")
+LEARN_SECTION = ("Train a policy on a CPU: 47/50 on libero_object and 49/50 on swap, on the keys its levers were "
+                 "chosen on, where the nearest demonstration replayed blind gets 37/50 and 26/50")
 
 
 def backbone_family(name: str) -> dict:
