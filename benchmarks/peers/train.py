@@ -87,6 +87,19 @@ def dataset_summary(root: Path) -> dict:
             "state_dim": int(feats["observation.state"]["shape"][0]), "action_dim": int(feats["action"]["shape"][0])}
 
 
+def trained_frames(root: Path, extra: list[str]) -> int:
+    """Frames of the episodes lerobot-train reads: all, or those ``--dataset.episodes=[...]`` names."""
+    from wamcore.data.lerobot import LeRobotDataset
+
+    ds = LeRobotDataset(root, check_videos=False)
+    picked = [a.split("=", 1)[1] for a in extra if a.startswith("--dataset.episodes=")]
+    episodes = json.loads(picked[-1]) if picked else range(ds.num_episodes)
+    bad = [e for e in episodes if not 0 <= int(e) < ds.num_episodes]
+    if bad:
+        raise PeerError(f"--dataset.episodes names {bad}, the dataset {root} has episodes 0..{ds.num_episodes - 1}")
+    return int(sum(ds.episode_length(int(e)) for e in episodes))
+
+
 def copy_as_images(src: Path, dst: Path, size: int | None) -> None:
     """wamcore's reader -> wamcore's writer, cameras as PNG image features (resized when ``size``)."""
     import numpy as np
@@ -254,8 +267,11 @@ def train(args, extra: list[str]) -> int:
         raise PeerError(f"{exe} does not exist: make the peer environment with bash benchmarks/peers/setup_venv.sh")
     if args.out.exists() and any(args.out.iterdir()):
         raise PeerError(f"--out {args.out} is not empty; choose a new folder")
+    from wamcore.data.lerobot import recording_digest
+
     src = args.dataset.resolve()
     summary = dataset_summary(src)
+    summary["recording_digest"] = recording_digest(src)  # benchmarks/peers/table.py checks it
     hw = {tuple(v) for v in summary["image_hw"].values()}
     recorded = next(iter(hw))[0] if len(hw) == 1 and next(iter(hw))[0] == next(iter(hw))[1] else None
     needs_copy = any(d == "video" for d in summary["cameras"].values()) or (
@@ -313,7 +329,9 @@ def train(args, extra: list[str]) -> int:
         "steps": steps,
         "batch_size": args.batch_size,
         "samples_seen": steps * args.batch_size,
-        "epochs": round(steps * args.batch_size / summary["frames"], 3),
+        # over the frames of the episodes trained on (--dataset.episodes may name fewer than recorded)
+        "epochs": round(steps * args.batch_size / trained_frames(src, extra), 3),
+        "trained_frames": trained_frames(src, extra),
         "wall_s": timing["wall_s"],
         "train_loop_s": timing["loop_s"],
         "calibration": calibration,

@@ -31,13 +31,14 @@ def test_peers_table_counts_and_pairs_on_the_reference(tmp_path):
     (tmp_path / "rows.json").write_text(json.dumps(rows))
     assert table.main([str(tmp_path / "rows.json"), "--out", str(tmp_path / "out")]) == 0
     got = json.loads((tmp_path / "out" / "peers.json").read_text())["rows"]
-    assert got[0]["suites"]["libero_object"] == {"successes": 4, "episodes": 50}
-    assert got[1]["suites"]["libero_object"] == {"successes": 6, "episodes": 50}
+    assert got[0]["suites"]["libero_object"]["draws"] == [{"successes": 4, "episodes": 50}]
+    assert got[1]["suites"]["libero_object"]["draws"] == [{"successes": 6, "episodes": 50}]
+    assert got[1]["suites"]["libero_object"]["mean"] == pytest.approx(0.12)
     want = {s["group"]: s for s in compare_folders(rows["rows"][0]["eval"], rows["rows"][1]["eval"])["suites"]}
-    v = got[1]["vs_reference"]["libero_object"]
+    (v,) = got[1]["vs_reference"]["libero_object"]
     assert (v["only_reference"], v["only_this"]) == (want["libero_object"]["b_only_a"], want["libero_object"]["c_only_b"])
     assert v["p_value"] == pytest.approx(want["libero_object"]["p_value"])
-    assert "| nearest | 6 / 50 | 0 / 50 |" in (tmp_path / "out" / "peers.md").read_text()
+    assert "| nearest | 1 | 12 % (12-12; 6/50) | 0 % (0-0; 0/50) |" in (tmp_path / "out" / "peers.md").read_text()
     with pytest.raises(SystemExit, match="reference 'other'"):
         table.build({**rows, "reference": "other"})
 
@@ -128,3 +129,49 @@ def test_layout_probe_reads_a_layout_that_is_there_and_not_one_that_is_not():
     assert probe.cv_accuracy(x, np.repeat(y_ep, 2), groups, 1.0, folds=10) >= 0.95
     chance = probe.cv_accuracy(x, np.repeat(rng.permutation(y_ep), 2), groups, 1.0, folds=10)
     assert 0.2 < chance < 0.8
+
+
+def _fake_train_record(path, recording, digest):
+    path.write_text(json.dumps({"samples_seen": 800, "train_loop_s": 100.0, "wall_s": 110.0, "steps": 100,
+                                "batch_size": 8, "epochs": 0.5,
+                                "dataset": {"path": str(recording), "recording_digest": digest}}))
+    return str(path)
+
+
+def test_peers_table_over_draws_and_the_recording_each_peer_saw(tmp_path):
+    """Mean and range over draws, the better peer per suite, wamcore's best and worst draw against
+    it, and a peer trained on another recording than its entry names is refused."""
+    from wamcore.data.lerobot import recording_digest
+    from wamcore.data.synthetic import build_synthetic_dataset
+
+    table = _load("benchmarks/peers/table.py")
+    rec_a = build_synthetic_dataset(tmp_path / "rec_a", lengths=(6,), image_size=16, fps=20)
+    rec_b = build_synthetic_dataset(tmp_path / "rec_b", lengths=(7,), image_size=16, fps=20)
+    da, db = recording_digest(rec_a), recording_digest(rec_b)
+    assert da != db and recording_digest(rec_a) == da
+    learned, nosub = str(A40I / "subgoal" / "step-00003000"), str(A40I / "no_subgoal" / "step-00003000")
+    peer = lambda i, rec, dig: {"eval": [nosub, learned][i], "recording": str(rec),  # noqa: E731
+                                "train_peer": _fake_train_record(tmp_path / f"tp{i}.json", rec, dig)}
+    rows = {"reference": "wamcore", "rows": [
+        {"name": "wamcore", "draws": [{"eval": learned, "recording": str(rec_a)}, {"eval": nosub}]},
+        {"name": "peer", "peer": True, "draws": [peer(0, rec_a, da), peer(1, rec_a, da)]}]}
+    got = table.build(rows)
+    w, pr = got["rows"]
+    assert w["suites"]["libero_object"]["draws"] == [{"successes": 4, "episodes": 50}, {"successes": 6, "episodes": 50}]
+    assert w["suites"]["libero_object"]["mean"] == pytest.approx(0.10)
+    assert (w["suites"]["libero_object"]["min"], w["suites"]["libero_object"]["max"]) == (0.08, 0.12)
+    assert pr["epochs"] == 0.5 and pr["samples_seen"] == 800
+    v = got["versus_better_peer"]["libero_object"]
+    assert v["peer"] == "peer" and v["best"]["draw"] == nosub and v["worst"]["draw"] == learned
+    assert v["best"]["p_value"] == 1.0  # the same folder on both sides: no discordant keys
+    assert (v["best"]["only_reference"], v["best"]["only_peer"]) == (0, 0)
+    # a peer draw trained on recording b, whose entry names recording a: refused, naming both
+    rows["rows"][1]["draws"][1] = {**peer(1, rec_b, db), "recording": str(rec_a)}
+    with pytest.raises(SystemExit, match=r"row 'peer' draw 1: .* was trained on .*rec_b.*not on the recording"):
+        table.build(rows)
+    rows["rows"][1]["draws"][1] = {k: v for k, v in peer(1, rec_a, None).items()}
+    with pytest.raises(SystemExit, match="no recording digest"):
+        table.build(rows)
+    rows["rows"][1]["draws"][1] = {k: v for k, v in peer(1, rec_a, da).items() if k != "recording"}
+    with pytest.raises(SystemExit, match="must name the recording"):
+        table.build(rows)

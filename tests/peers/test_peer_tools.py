@@ -121,3 +121,11 @@ def test_loss_curve_steps_come_from_the_log_frequency_not_the_rounded_counts(tmp
     assert [p["samples"] for p in got] == [4000, 8000, 12000, 16000] and [p["loss"] for p in got] == [2.5, 1.75, 1.5, 1.25]
     raw = train.run_lerobot([sys.executable, "-c", code, *lines], tmp_path / "log2.txt", env=None)["loss_curve"]
     assert [p["step"] for p in raw] == [500, 1000, 1000, 2000]  # what the rounded counts alone would give
+
+
+def test_epochs_count_the_frames_of_the_episodes_trained_on(video_dataset):
+    # train_peer.json's epochs divide by these frames, not by every recorded one
+    assert train.trained_frames(video_dataset, []) == 6 + 9
+    assert train.trained_frames(video_dataset, ["--dataset.episodes=[1]"]) == 9
+    with pytest.raises(train.PeerError, match=r"--dataset.episodes names \[2\]"):
+        train.trained_frames(video_dataset, ["--dataset.episodes=[0,2]"])

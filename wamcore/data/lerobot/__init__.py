@@ -32,4 +32,23 @@ from .format import __all__ as _format_names
 from .reader import LeRobotDataset
 from .writer import LeRobotWriter
 
-__all__ = [*_format_names, "LeRobotDataset", "LeRobotWriter"]
+__all__ = [*_format_names, "LeRobotDataset", "LeRobotWriter", "recording_digest"]
+
+
+def recording_digest(root) -> str:
+    """sha256 over every file of a LeRobot dataset's ``meta/``, ``data/`` and ``videos/`` (paths and
+    bytes, sorted): which recording a policy was trained on, whatever folder it was copied to."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+    h = hashlib.sha256()
+    for part in ("meta", "data", "videos"):
+        for f in sorted(p for p in (root / part).rglob("*") if p.is_file()):
+            h.update(f"{f.relative_to(root).as_posix()}|{f.stat().st_size}|".encode())
+            with open(f, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+    return "sha256:" + h.hexdigest()
