@@ -159,7 +159,7 @@ def test_episode_memory_is_bounded_for_clients_that_never_reset(tiny_checkpoint)
     policy.max_episodes = 4
     rng = np.random.default_rng(5)
     o = _obs(rng)
-    first = policy.predict(_batch(o, "e0", 0))
+    policy.predict(_batch(o, "e0", 0))
     for e in range(1, 10):
         policy.predict(_batch(_obs(rng), f"e{e}", 0))
         assert len(policy._last) == min(e + 1, 4)
@@ -167,12 +167,11 @@ def test_episode_memory_is_bounded_for_clients_that_never_reset(tiny_checkpoint)
     # a running episode is touched every replan: it keeps its memory while others come and go
     live = policy.session()
     live.max_episodes = 2
-    a0 = live.predict(_batch(o, "live", 0))[0]
+    live.predict(_batch(o, "live", 0))
     for e in range(6):
         live.predict(_batch(_obs(rng), f"other{e}", 0))
-        nxt = live.predict(_batch(o, "live", N * (e + 1)))[0]
-    assert "live" in live._last
-    del first, a0, nxt
+        live.predict(_batch(o, "live", N * (e + 1)))
+        assert "live" in live._last and len(live._last) == 2
 
 
 def test_remote_policy_without_episode_keys_replays_the_in_process_harness(ensembling):

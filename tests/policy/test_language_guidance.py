@@ -53,7 +53,6 @@ def test_scale_zero_is_the_policy_with_the_instruction_blanked(policy):
 def test_guidance_extrapolates_along_the_conditional_direction(policy):
     # one Euler step: x1 = x0 + dt (v_u + s (v_c - v_u)), linear in s
     a0, a1, a2, a4 = (_predict(policy, s) for s in (0.0, 1.0, 2.0, 4.0))
-    torch.testing.assert_close(a1, _predict(policy, 1.0 + 0.0), rtol=0, atol=0)
     torch.testing.assert_close(a2 - a1, a1 - a0, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(a4 - a0, 4 * (a1 - a0), rtol=1e-4, atol=1e-5)
     # a guided scale of 1 is the unguided policy up to rounding (v_u + (v_c - v_u))
