@@ -65,6 +65,19 @@ def register(sub) -> None:
                         "load it; raw: the trained weights; ema: the average or an error")
     h.add_argument("--json-out", help="write the report here (atomically) as well as to stdout")
     h.set_defaults(func=health)
+    s = own.add_parser("subgoal-arms", help="what the subgoal is worth to the expert: open-loop action error with "
+                                            "the subgoal from the mapper's z_hat, the teacher's z*, a shuffled "
+                                            "z_hat, z = 0 and the current frame (held-out episodes)")
+    s.add_argument("checkpoint", help="a stage-2 checkpoint folder")
+    s.add_argument("--dataset", default=None, help="the recording (default: the one the checkpoint was trained on)")
+    s.add_argument("--val-episodes", type=int, default=None,
+                   help="held-out episodes, the last ones (default: data.val_episodes of the training run)")
+    s.add_argument("--weights", default="auto", choices=["auto", "raw", "ema"],
+                   help="auto (default): the moving average where the run kept one, as deployed")
+    s.add_argument("--max-pairs", type=int, default=512, help="held-out windows compared (default 512)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the shuffle and of the flow noise")
+    s.add_argument("--json-out", help="write the result here (atomically) as well as to stdout")
+    s.set_defaults(func=subgoal_arms_cmd)
     w = own.add_parser("world-digest", help="the sha256 of a checkpoint's world model (teacher + decoder D), for "
                                             "stage2.world_from.digest: train another backbone on it, frozen")
     w.add_argument("checkpoint", help="a stage-1 or stage-2 checkpoint folder")
@@ -240,6 +253,29 @@ def open_loop(args) -> int:
                              state_key=obs.state_key or "observation.state", action_key=obs.action_key,
                              progress=not args.no_progress)
     result = {"policy": str(args.policy), "dataset": str(args.dataset), "selection": args.episodes, **result}
+    if args.json_out:
+        atomic_write_json(args.json_out, result)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def subgoal_arms_cmd(args) -> int:
+    import sys
+
+    from wamcore.errors import UsageError, WamcoreError
+    from wamcore.eval.subgoal_arms import checkpoint_subgoal_arms, format_arms
+    from wamcore.io import atomic_write_json
+
+    if args.max_pairs < 2:
+        raise UsageError(f"--max-pairs {args.max_pairs}: expected at least 2 (the shuffled arm needs a partner)")
+    try:
+        result = checkpoint_subgoal_arms(args.checkpoint, args.dataset, args.val_episodes, weights=args.weights,
+                                         max_pairs=args.max_pairs, seed=args.seed)
+    except WamcoreError:
+        raise
+    except (ValueError, OSError) as exc:
+        raise UsageError(str(exc)) from exc
+    print(format_arms(result), file=sys.stderr)
     if args.json_out:
         atomic_write_json(args.json_out, result)
     print(json.dumps(result, indent=2))

@@ -635,13 +635,12 @@ def stage2_health(policy: WorldActionPolicy, val_ds, step: int, health, batch_si
                          partner=partner, step=step, episodes=eps)
 
 
-def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_episodes: int | None = None,
-                      weights: str = "auto") -> dict:
-    """The health report of a saved stage-1 or stage-2 checkpoint, on the held-out episodes of
-    ``dataset`` (default: the one it was trained on) split as ``val_episodes`` (default: as in
-    training). Builds the stage's runner from the checkpoint's own config. ``weights``: ``auto``
-    (default: the moving average where the run kept one, as evaluation, export and serving load
-    it), ``raw`` or ``ema``; the report's ``weights`` says which."""
+def checkpoint_runner(path: str | Path, dataset: str | Path | None = None, val_episodes: int | None = None,
+                      weights: str = "auto"):
+    """(runner, model, spec, checkpoint, weights) of a saved stage-1 or stage-2 checkpoint, built
+    from its own config on ``dataset`` (default: the one it was trained on) split as
+    ``val_episodes`` (default: as in training), with ``weights`` loaded (``auto``: the moving
+    average where the run kept one, as evaluation, export and serving load it; ``raw``; ``ema``)."""
     from wamcore.train.config import RunConfig
 
     ckpt = open_checkpoint(path)
@@ -653,12 +652,12 @@ def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_e
     if val_episodes is not None:
         data["val_episodes"] = int(val_episodes)
     if int(data.get("val_episodes", 0)) < 1:
-        raise ConfigError(f"{ckpt.path / 'config.json'}: data.val_episodes is {data.get('val_episodes', 0)}: the health "
-                          "report is computed on held-out episodes; give --val-episodes N (N >= 1)")
+        raise ConfigError(f"{ckpt.path / 'config.json'}: data.val_episodes is {data.get('val_episodes', 0)}: the report "
+                          "is computed on held-out episodes; give --val-episodes N (N >= 1)")
     policy = {k: v for k, v in ckpt.meta["policy"].items() if k != "observation"}
     # a saved config never runs remote code (as every checkpoint and export load; with_supplied_weights)
     policy["backbone"] = {**policy["backbone"], "trust_remote_code": False}
-    train_spec = {**ckpt.meta["train"], "init_from": None, "allow_random_teacher": True,
+    train_spec = {**ckpt.meta["train"], "init_from": None, "allow_random_teacher": True, "world_from": None,
                   "health": {**ckpt.meta["train"].get("health", {}), "check": True}}
     run = RunConfig.model_validate({"policy": policy, "data": data, kind: train_spec})
     runner = Stage1Runner() if kind == "stage1" else Stage2Runner()
@@ -666,7 +665,16 @@ def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_e
     model = runner.build(run, spec)
     load_into(model, ckpt.weights(which), ckpt.weights_file(which))
     model.eval()
+    return runner, model, spec, ckpt, which
+
+
+def checkpoint_health(path: str | Path, dataset: str | Path | None = None, val_episodes: int | None = None,
+                      weights: str = "auto") -> dict:
+    """The health report of a saved stage-1 or stage-2 checkpoint, on the held-out episodes of
+    ``dataset`` (default: the one it was trained on) split as ``val_episodes`` (default: as in
+    training); the report's ``weights`` says which weights (:func:`checkpoint_runner`)."""
+    runner, model, spec, ckpt, which = checkpoint_runner(path, dataset, val_episodes, weights)
     report, line, _ = runner.health(model, ckpt.step, spec)
     if which == "ema":
         line += " (ema weights)"
-    return {"kind": kind, "checkpoint": str(ckpt.path), "line": line, **report, "weights": which}
+    return {"kind": ckpt.kind, "checkpoint": str(ckpt.path), "line": line, **report, "weights": which}
