@@ -24,6 +24,9 @@ def test_the_scripted_expert_lifts_what_the_goal_names(tmp_path):
     # the same scene, another named object: the expert reads the goal, lifts the cream cheese
     assert cheese["success"] and cheese["goal_objects"] == ["cream_cheese_1"]
     assert cheese["lifted"] == ["cream_cheese_1"]
+    # and the policy is told what the goal names, not the scene's usual target
+    assert soup["instruction"] == "pick up the alphabet soup and place it in the basket"
+    assert cheese["instruction"] == "pick the cream cheese and place it in the basket"
 
 
 def test_a_policy_that_never_grasps_lifts_nothing(tmp_path):

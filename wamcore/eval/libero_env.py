@@ -44,6 +44,38 @@ def _suite_names() -> list[str]:
     return list(benchmark.get_benchmark_dict())
 
 
+def bddl_language(task) -> str:
+    """The instruction a task's BDDL file states (``(:language ...)``), lower case."""
+    import re
+
+    from libero.libero import get_libero_path
+
+    path = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    if not os.path.isfile(path):
+        raise EvalInputError(f"{path}: the task's BDDL file is not installed")
+    with open(path) as f:
+        found = re.search(r"\(:language\s+([^)]*)\)", f.read())
+    if found is None:
+        raise EvalInputError(f"{path}: no (:language ...) in the BDDL file")
+    return " ".join(found.group(1).lower().split())
+
+
+#: LIBERO-PRO's suites that rewrite the instruction in the BDDL file but keep the base task's file
+#: name, from which LIBERO derives ``task.language``: rephrased (``_lan``), another goal (``_task``)
+INSTRUCTION_PERTURBED = ("_lan", "_task")
+
+
+def task_instruction(task, suite: str, source: str = "auto") -> str:
+    """What the policy is told for ``task`` of ``suite``. ``task``: LIBERO's ``task.language``,
+    derived from the BDDL file's name (the string LIBERO policies are trained and evaluated
+    on); ``bddl``: the BDDL file's own ``(:language ...)``; ``auto``: the BDDL's in the suites
+    that perturb the instruction (``INSTRUCTION_PERTURBED``), where ``task.language`` would tell
+    the policy the unperturbed one, else the name's."""
+    if source == "task" or (source == "auto" and not suite.endswith(INSTRUCTION_PERTURBED)):
+        return task.language
+    return bddl_language(task)
+
+
 def resolve_tasks(spec: EvalSpec) -> list[TaskRef]:
     """The tasks the spec names, in spec order; unknown names raise with the valid ones listed."""
     bench = _suite_names()
@@ -70,7 +102,8 @@ def resolve_tasks(spec: EvalSpec) -> list[TaskRef]:
                     raise EvalInputError(f"suite {s.name!r}: unknown task {t!r}; valid tasks: {names}")
                 idx = names.index(t)
             task = suite.get_task(idx)
-            refs.append(TaskRef(suite=s.name, task=idx, name=task.name, instruction=task.language))
+            refs.append(TaskRef(suite=s.name, task=idx, name=task.name,
+                                instruction=task_instruction(task, s.name, spec.instruction_source)))
     return refs
 
 
@@ -96,7 +129,7 @@ class LiberoTaskEnv:
         self.spec = spec
         suite = _suite(suite_name)
         t = suite.get_task(task)
-        self.instruction = t.language
+        self.instruction = task_instruction(t, suite_name, spec.instruction_source)
         self.init_states = np.asarray(suite.get_task_init_states(task))
         if spec.placements is None and spec.trials_per_task > len(self.init_states):
             raise EvalInputError(

@@ -338,7 +338,8 @@ def run_eval(
                         extra = {"first_success_step": ep.first_success_step, "policy_status": ep.policy_status}
                     extra = {**(extra or {}), "state_sha256": payload["state_sha256"],
                              # which objects left the table: adherence when the instruction names another
-                             "lifted": payload.get("lifted", []), "goal_objects": payload.get("goal_objects", [])}
+                             "lifted": payload.get("lifted", []), "goal_objects": payload.get("goal_objects", []),
+                             "instruction": w.job.instruction}
                     record(w.job, payload["success"], payload["steps"], None, extra)
                     w.job = None
                 else:

@@ -90,6 +90,11 @@ class EvalSpec(StrictModel):
     #: the named split these keys are (issue 39): ``test...`` keys are official init states,
     #: ``val...`` keys fresh placements; None (left out of the saved spec) for unsplit specs
     split: str | None = Field(default=None, pattern=r"^(val|test)[a-z0-9_]*$")
+    #: the instruction sent (wamcore.eval.libero_env.task_instruction): ``auto`` the BDDL file's own
+    #: in LIBERO-PRO's ``_lan`` and ``_task`` suites (which rewrite it there), else LIBERO's
+    #: ``task.language``; ``task`` always that, ``bddl`` always the file's; ``auto`` is left out of
+    #: the saved spec
+    instruction_source: Literal["auto", "task", "bddl"] = "auto"
 
     @model_serializer(mode="wrap")
     def _drop_unset_placements(self, handler):
@@ -98,6 +103,8 @@ class EvalSpec(StrictModel):
             for k in ("placements", "split"):
                 if data.get(k) is None:
                     data.pop(k, None)
+            if data.get("instruction_source") == "auto":
+                data.pop("instruction_source")
         return data
 
     @model_validator(mode="after")
