@@ -76,8 +76,13 @@ def per_object_nearest(recorded: Sequence[dict[str, Any]], references: dict[tupl
 def check_heldout(dataset_root, eval_suites: Sequence[str] = EVAL_SUITES, tol: float = COINCIDE_TOL,
                   mujoco_gl: str = "egl") -> dict[str, Any]:
     """Compare every recorded placement of ``dataset_root`` with the official init states of the
-    same task in ``eval_suites``. ``ok`` is true when none coincides."""
-    rec = recorded_placements(LeRobotDataset(dataset_root))
+    same task in ``eval_suites``, and every episode's goal with the (scene, named object) pairs of
+    ``libero_object_task`` (wamcore.eval.goals). ``ok`` is true when nothing coincides."""
+    from wamcore.eval.goals import HELD_OUT_SUITE, recorded_goal_pairs
+
+    ds = LeRobotDataset(dataset_root)
+    rec = recorded_placements(ds)
+    goal_hits = recorded_goal_pairs(ds, HELD_OUT_SUITE)
     tasks = sorted({r["task"] for r in rec})
     refs, nearest = {}, {}
     for suite in eval_suites:
@@ -88,7 +93,7 @@ def check_heldout(dataset_root, eval_suites: Sequence[str] = EVAL_SUITES, tol: f
         nearest[r["key"]] = round(d, 5)
     hits = coincidences(rec, refs, tol)
     return {"dataset": str(dataset_root), "episodes": len(rec), "eval_suites": list(eval_suites), "tasks": tasks,
-            "tol_m": tol, "coincidences": hits, "ok": not hits,
+            "tol_m": tol, "coincidences": hits, "held_out_goal_pairs": goal_hits, "ok": not hits and not goal_hits,
             "nearest_per_object_m": per_object_nearest(rec, refs),
             "min_distance_to_eval_m": min(nearest.values()) if nearest else None,
             "median_distance_to_eval_m": float(np.median(list(nearest.values()))) if nearest else None}

@@ -104,6 +104,13 @@ def resolve_tasks(spec: EvalSpec) -> list[TaskRef]:
             task = suite.get_task(idx)
             refs.append(TaskRef(suite=s.name, task=idx, name=task.name,
                                 instruction=task_instruction(task, s.name, spec.instruction_source)))
+    if spec.goals is not None:  # a goal override the scene cannot take fails before anything runs
+        from wamcore.eval.goals import GoalError, check_goals
+
+        try:
+            check_goals(spec, refs)
+        except GoalError as exc:
+            raise EvalInputError(str(exc)) from None
     return refs
 
 
@@ -148,6 +155,18 @@ class LiberoTaskEnv:
         self._gate_open = not self.on_demand
         self._renders = 0  # camera renders made through the gate (on demand)
         self.env = OffScreenRenderEnv(**kwargs)
+        self._task, self._where = task, f"{suite_name} task {task}"
+        self._goal = None
+        if spec.goals is not None:  # trials that name another object of the scene (wamcore.eval.goals)
+            from wamcore.eval import goals
+
+            e = self.env.env
+            base = [[str(a) for a in g] for g in e.parsed_problem["goal_state"]]
+            _, movable = goals.scene_goal(t)
+            _, target, region = goals.single_goal(base, movable, self._where)
+            pool = goals.candidates(spec.goals, t.bddl_file, target, region, movable,
+                                    goals.held_out_pairs(spec.goals.held_out), self._where)
+            self._goal = (base, self.instruction, target, pool)
         if spec.placements is not None:  # recording from wide placements instead of the official states
 
             self.init_states = sample_init_states(self.env, spec.placements, task, spec.trials_per_task,
@@ -204,6 +223,8 @@ class LiberoTaskEnv:
         """Seed, reset, load init state ``trial``, then the settle steps; images rendered for the last."""
         self.env.seed(self.spec.seed)  # per episode, so results do not depend on worker scheduling
         self._run(self.env.reset, render=False)
+        if self._goal is not None:  # after the reset, which a hard reset rebuilds the problem in
+            self._name_goal(trial)
         # robosuite keeps the gripper's command integrator across resets that reuse the sim
         # (hard_reset=false); a new env starts it at zero, so an episode must not depend on the last
         for robot in self.env.env.robots:
@@ -215,6 +236,18 @@ class LiberoTaskEnv:
             obs, _, _, _ = self._run(lambda: self.env.step(self.spec.settle_action), render=render and i == n - 1)
         self._lift_base, self._lift_max, self._lift_first, self._lift_step = self._heights(), {}, {}, 0
         return obs
+
+    def _name_goal(self, trial: int) -> None:
+        """This trial's goal object: the task's goal predicate and instruction rewritten, so the
+        simulator's success check and the scripted demonstrator (which reads the goal) follow it."""
+        from wamcore.eval import goals
+
+        base, instruction, target, pool = self._goal
+        obj = goals.goal_for_trial(self.spec.goals, self._task, trial, target, pool)
+        goal_state, self.instruction = goals.rewrite(base, instruction, target, obj, self._where)
+        e = self.env.env
+        e.parsed_problem["goal_state"] = goal_state
+        e.obj_of_interest = [obj if o == target else o for o in e.obj_of_interest]
 
     def step(self, action: np.ndarray, render: bool = True):
         """One control step; with on-demand rendering, camera images are in obs only if ``render``."""

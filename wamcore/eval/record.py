@@ -196,6 +196,8 @@ def record_dataset(
                          "placement_kind": kind, "placement_seed": seed,
                          "placement": json.dumps(placements[(ep.suite, int(ep.task), int(ep.episode))],
                                                  sort_keys=True)}
+                if spec.goals is not None:  # what this trial named (wamcore.eval.goals): the held-out check reads it
+                    extra["goal_objects"] = json.dumps(list(ep.goal_objects))
                 writer.add_episode(frames, task=ep.instruction, extra=extra, key=ep.key)
                 counts["recorded"] += 1
             else:

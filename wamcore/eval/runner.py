@@ -60,6 +60,7 @@ class RecordedEpisode:
     state: np.ndarray
     action: np.ndarray
     policy_status: str = ""  # the policy's status(episode_id)["status"] at the end, if it reports one
+    goal_objects: tuple[str, ...] = ()  # the movable objects the episode's goal named (the simulator's)
 
     @property
     def key(self) -> str:
@@ -380,7 +381,7 @@ def _recorded(job: _Job, payload: dict, policy_status: str) -> RecordedEpisode:
         images={v: np.concatenate([p["images"][v] for p in parts]) for v in views},
         state=np.concatenate([p["state"] for p in parts]) if parts else np.zeros((0, 8), np.float32),
         action=np.concatenate([p["action"] for p in parts]) if parts else np.zeros((0, 7), np.float32),
-        policy_status=policy_status,
+        policy_status=policy_status, goal_objects=tuple(payload.get("goal_objects", ())),
     )
 
 

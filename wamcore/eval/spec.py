@@ -14,6 +14,7 @@ from typing import Any, Literal
 
 from pydantic import Field, NonNegativeInt, PositiveInt, model_serializer, model_validator
 
+from wamcore.eval.goals import GoalSpec
 from wamcore.eval.placements import PlacementSpec
 from wamcore.specs import StrictModel
 
@@ -95,12 +96,15 @@ class EvalSpec(StrictModel):
     #: ``task.language``; ``task`` always that, ``bddl`` always the file's; ``auto`` is left out of
     #: the saved spec
     instruction_source: Literal["auto", "task", "bddl"] = "auto"
+    #: trials whose goal and instruction name another object of the scene (wamcore.eval.goals; a
+    #: recording's, issue 40); None (left out of the saved spec): every trial the task's own goal
+    goals: GoalSpec | None = None
 
     @model_serializer(mode="wrap")
     def _drop_unset_placements(self, handler):
         data = handler(self)
         if isinstance(data, dict):
-            for k in ("placements", "split"):
+            for k in ("placements", "split", "goals"):
                 if data.get(k) is None:
                     data.pop(k, None)
             if data.get("instruction_source") == "auto":
@@ -114,6 +118,9 @@ class EvalSpec(StrictModel):
         if self.split.startswith("test") and self.placements is not None:
             raise ValueError(f"split: {self.split!r} is a test split, whose keys are the official init states; "
                              "placements must be unset")
+        if self.split.startswith("test") and self.goals is not None:
+            raise ValueError(f"split: {self.split!r} is a test split, whose goals are the suite's own; goals must "
+                             "be unset")
         if self.split.startswith("val") and self.placements is None:
             raise ValueError(f"split: {self.split!r} is a validation split; without placements its keys would be the "
                              "official init states, the test keys")

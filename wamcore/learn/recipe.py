@@ -477,6 +477,9 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
         if verdict["coincidences"]:
             raise RuntimeError(f"{out / 'heldout.json'}: recorded placements coincide with evaluation init states: "
                                f"{verdict['coincidences'][:5]}")
+        if verdict["held_out_goal_pairs"]:
+            raise RuntimeError(f"{out / 'heldout.json'}: recorded episodes name held-out (scene, object) pairs of "
+                               f"libero_object_task (goals.held_out): {verdict['held_out_goal_pairs'][:5]}")
         if not verdict["ok"]:
             raise RuntimeError(f"{out / 'heldout.json'}: the recording breaks the protocol (size.held_out, size.val): "
                                f"{verdict['protocol']['problems'][:5]}")
