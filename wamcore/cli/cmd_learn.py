@@ -25,6 +25,12 @@ def register(sub) -> None:
     r.add_argument("--backbone", default="qwen3vl", help="adapter of the cpu preset (default qwen3vl)")
     r.add_argument("--ablate-subgoal", action="store_true",
                    help="the subgoal ablation: the expert reads h_t alone (own stage-2 folder, same data and seed)")
+    r.add_argument("--family", default=None, metavar="BACKBONE",
+                   help="another backbone family's arm on this run's recording and stage 1 (own stage-2 folder "
+                        "train_<family>, evaluations tagged <family>; steps stage2 val test plot)")
+    r.add_argument("--frozen-world", action="store_true",
+                   help="with --family: its stage 2 loads the main arm's world model (teacher and decoder D at "
+                        "size.test_checkpoint, with their digest), frozen (the paper's level 3)")
     r.add_argument("--stage2-stop-at", type=int, default=None, metavar="STEP",
                    help="end stage 2 at this checkpoint step, same config and schedule (rerun without it to go on)")
     r.add_argument("--mujoco-gl", default="egl", choices=["egl", "osmesa"])
@@ -124,7 +130,8 @@ def run(args) -> int:
         result = run_recipe(args.out, size, backbone=args.backbone, steps=tuple(args.steps) if args.steps else None,
                             ablate_subgoal=args.ablate_subgoal, mujoco_gl=args.mujoco_gl,
                             progress=not args.no_progress, stage2_stop_at=args.stage2_stop_at,
-                            overrides=args.overrides, allow_test_reuse=args.allow_test_reuse)
+                            overrides=args.overrides, allow_test_reuse=args.allow_test_reuse,
+                            family=args.family, frozen_world=args.frozen_world)
     except WamcoreError:
         raise
     except (ValueError, ValidationError, OSError, RuntimeError) as exc:  # a size, step or folder it cannot use

@@ -112,15 +112,22 @@ def _named(instruction: str, target: str, where: str):
 def recorded_goal_pairs(dataset, held_out_suite: str = HELD_OUT_SUITE) -> list[str]:
     """The episodes of a recording that name a held-out (scene, object) pair of ``held_out_suite``
     (``suite/task/trial names object``); episodes recorded without ``goals`` name their task's
-    own target, which is checked as well."""
-    from wamcore.eval.libero_env import _suite
+    own target, which is checked as well. Episodes without a ``suite`` (not recorded from LIBERO)
+    name no scene and are passed over."""
+    from wamcore.eval.libero_env import _suite, _suite_names
 
     held = held_out_pairs(held_out_suite)
+    known = set(_suite_names())
     files: dict[tuple[str, int], str] = {}
     hits = []
     for e in dataset.episodes:
-        suite, task = str(e.get("suite", "")), int(e.get("task_id", -1))
+        if "suite" not in e:
+            continue
+        suite, task = str(e["suite"]), int(e.get("task_id", -1))
         if (suite, task) not in files:
+            if suite not in known:
+                raise ValueError(f"{getattr(dataset, 'root', 'recording')}: episode {e.get('key', '?')} names the "
+                                 f"suite {suite!r}, which LIBERO does not have")
             files[(suite, task)] = _suite(suite).get_task(task).bddl_file
         named = json.loads(e["goal_objects"]) if "goal_objects" in e else None
         if named is None:  # the task's own goal

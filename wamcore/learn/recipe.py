@@ -312,15 +312,40 @@ def eval_spec(size: RecipeSize):
         SuiteSpec(name=s.name, tasks=size.tasks, max_steps=s.max_steps).model_dump() for s in spec.suites]})
 
 
+def arm_tag(ablate_subgoal: bool = False, family: str | None = None, frozen_world: bool = False) -> str:
+    """The name of an arm's stage-2 folder (``train_<tag>``, ``train`` for the main arm) and of its
+    evaluations (``eval/.../<tag>``): ``subgoal`` (the main arm), ``no_subgoal`` (the ablation),
+    ``<family>`` (another backbone family on the same recording and stage 1, its D trained as the
+    main arm's) or ``<family>_frozen_world`` (its D and teacher the main arm's, frozen: level 3)."""
+    if family is None:
+        if frozen_world:
+            raise ValueError("frozen_world: the main arm trains its own world decoder; a frozen one is for "
+                             "another family (--family)")
+        return "no_subgoal" if ablate_subgoal else "subgoal"
+    if ablate_subgoal:
+        raise ValueError("--ablate-subgoal with --family: the ablation is an arm of the main family only")
+    return f"{family}_frozen_world" if frozen_world else family
+
+
 def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_subgoal: bool = False,
-               overrides: list[str] | None = None):
-    """The recipe's run config; ``overrides`` are ``--set KEY=VALUE`` items of the run config."""
+               overrides: list[str] | None = None, family: str | None = None, frozen_world: bool = False):
+    """The recipe's run config; ``overrides`` are ``--set KEY=VALUE`` items of the run config.
+    ``family``: another backbone family's arm (:func:`arm_tag`); ``frozen_world``: its stage 2
+    loads the main arm's world model (teacher and D at ``size.test_checkpoint``), frozen."""
     from wamcore.policy.presets import cpu_policy_config
     from wamcore.train.config import with_overrides
 
-    name = f"learn-{backbone}" + ("-no-subgoal" if ablate_subgoal else "")
-    policy = cpu_policy_config(backbone, **{**size.policy, "name": name, "condition_on_subgoal": not ablate_subgoal})
-    train_dir = out / ("train_no_subgoal" if ablate_subgoal else "train")
+    tag = arm_tag(ablate_subgoal, family, frozen_world)
+    if family == backbone:
+        raise ValueError(f"--family {family}: that is the run's own family (--backbone); name another one")
+    arm_family = family or backbone
+    name = f"learn-{arm_family}" + ("-no-subgoal" if ablate_subgoal else "") + ("-frozen-world" if frozen_world else "")
+    policy = cpu_policy_config(arm_family, **{**size.policy, "name": name,
+                                              "condition_on_subgoal": not ablate_subgoal})
+    if frozen_world:  # D cannot move: the freeze spec closes its group before step 1
+        policy = policy.model_copy(update={"freeze": policy.freeze.model_copy(
+            update={"groups": {**policy.freeze.groups, "decoder": "frozen"}})})
+    train_dir = out / ("train" if tag == "subgoal" else f"train_{tag}")
     lr = size.lr
     common = {"log_every": 10, "checkpoint_every": size.checkpoint_every, "keep_checkpoints": size.keep_checkpoints,
               "seed": size.seed + size.draw, "device": "cpu"}
@@ -336,11 +361,29 @@ def run_config(out: Path, size: RecipeSize, backbone: str = "qwen3vl", ablate_su
                    "output_dir": str(train_dir / "stage2"),
                    "optim": {**optim, "schedule": size.stage2_schedule,
                              "lr_backbone": lr, "lr_expert": lr, "lr_world": lr, "lr_mapper": lr},
-                   "init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}"),
+                   **_world_source(out, size, frozen_world),
                    "sampling": {"start_frames": size.stage2_start_frames, "start_weight": size.stage2_start_weight,
                                 "at_gripper_changes": size.stage2_start_at_gripper_changes},
                    **({"ema": {"decay": size.ema_decay}} if size.ema_decay is not None else {})},
     }, overrides)
+
+
+def _world_source(out: Path, size: RecipeSize, frozen_world: bool) -> dict[str, Any]:
+    """Where stage 2's world model comes from: stage 1 (trained on in stage 2), or, frozen, the
+    main arm's stage-2 checkpoint at ``size.test_checkpoint`` with its digest (level 3)."""
+    if not frozen_world:
+        return {"init_from": str(out / "train" / "stage1" / "checkpoints" / f"step-{size.stage1_steps:08d}")}
+    from wamcore.train.checkpoint import open_checkpoint
+    from wamcore.train.stages import world_digest
+
+    step = size.test_checkpoint or size.stage2_steps
+    source = out / "train" / "stage2" / "checkpoints" / f"step-{step:08d}"
+    if not source.is_dir():
+        raise ValueError(f"--frozen-world: {source} is missing; train the main arm's stage 2 to step {step} "
+                         "(size.test_checkpoint) first")
+    # the trained weights, as stage2.world_from loads them (load_frozen_world)
+    return {"init_from": None, "world_from": {"checkpoint": str(source),
+                                              "digest": world_digest(open_checkpoint(source).weights())}}
 
 
 def load_size(ref: str) -> RecipeSize:
@@ -400,7 +443,8 @@ def check_same_recipe(path: Path, recipe: dict[str, Any]) -> None:
 def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str = "qwen3vl",
                steps: tuple[str, ...] | None = None, ablate_subgoal: bool = False, mujoco_gl: str = "egl",
                progress: bool = True, stage2_stop_at: int | None = None,
-               overrides: list[str] | None = None, allow_test_reuse: bool = False) -> dict[str, Any]:
+               overrides: list[str] | None = None, allow_test_reuse: bool = False, family: str | None = None,
+               frozen_world: bool = False) -> dict[str, Any]:
     """Run the named recipe steps in order (each resumes); returns what each step reported.
 
     ``stage2_stop_at``: end stage 2 at that step (a checkpoint step) with the full run's config
@@ -408,7 +452,9 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     a later call without it goes on to the end. ``overrides``: ``--set KEY=VALUE`` items of the
     run config (``stage2.optim.lr_expert=1e-4``, ``policy.expert.layers=6``), merged before any
     step runs; the merged config is what training saves. ``steps`` None: :func:`default_steps`.
-    ``allow_test_reuse``: the ``test`` step may evaluate past the ledger's limit (it is counted)."""
+    ``allow_test_reuse``: the ``test`` step may evaluate past the ledger's limit (it is counted).
+    ``family`` / ``frozen_world``: another backbone family's arm on this run's recording and stage
+    1 (:func:`arm_tag`); its steps are stage2, val, test and plot (default: those)."""
     from wamcore.eval.record import RecordOptions, record_dataset
     from wamcore.eval.runner import run_eval
     from wamcore.scripted import make_scripted_policy
@@ -416,7 +462,13 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
     from wamcore.train.stages import Stage1Runner, Stage2Runner
 
     cfg = load_size(size) if isinstance(size, str) else size
+    if family is not None and steps is None:
+        steps = ("stage2", "val", "test", "plot") if cfg.has_protocol else ("stage2", "eval", "plot")
     steps = default_steps(cfg) if steps is None else tuple(steps)
+    shared = [s for s in steps if s in ("record", "record_clean", "check", "stage1", "baseline", "own")]
+    if family is not None and shared:
+        raise ValueError(f"steps: {shared} belong to the run itself (its recording, stage 1 and baselines), not to "
+                         f"the {family} arm; run them without --family first")
     unknown = [s for s in steps if s not in STEPS]
     if unknown:
         raise ValueError(f"steps: unknown {unknown}; choose from {list(STEPS)}")
@@ -429,13 +481,13 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
         raise ValueError(f"steps: {protocol_only} need a size with a protocol (size.val and size.test_checkpoint; "
                          "--size cpu_roam)")
     out = Path(out)
-    run = run_config(out, cfg, backbone, ablate_subgoal, overrides)  # a bad --set fails before any work
+    tag = arm_tag(ablate_subgoal, family, frozen_world)
+    run = run_config(out, cfg, backbone, ablate_subgoal, overrides, family, frozen_world)  # a bad --set fails first
     record_spec(cfg)  # and so does a bad placement field (shuffle naming an object not anchored, say)
     out.mkdir(parents=True, exist_ok=True)
     recipe = {"size": cfg.model_dump(mode="json"), "backbone": backbone, "overrides": list(overrides or [])}
     check_same_recipe(out / "recipe.json", recipe)
     atomic_write_json(out / "recipe.json", recipe)
-    tag = "no_subgoal" if ablate_subgoal else "subgoal"
     report: dict[str, Any] = {}
     timings_path = out / "timings.json"
     timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
@@ -653,8 +705,8 @@ def plot_success_vs_steps(out: str | Path) -> dict[str, Any]:
     points: dict[str, list[dict[str, Any]]] = {}
     # the official keys' curve (sizes without a protocol) and each validation set's
     arms = [(tag, out / "eval" / tag) for tag in ("subgoal", "no_subgoal")]
-    arms += [(f"{v.name}/{tag}", v / tag) for v in sorted((out / "eval" / "val").glob("val*"))
-             for tag in ("subgoal", "no_subgoal")]
+    arms += [(f"{v.name}/{a.name}", a) for v in sorted((out / "eval" / "val").glob("val*"))
+             for a in sorted(v.iterdir()) if a.is_dir() and not a.name.startswith("replay_")]
     for name, arm in arms:
         for folder in sorted(arm.glob("step-*")):
             if not (folder / "results.jsonl").is_file():
