@@ -33,9 +33,7 @@ def subgoal_arms(policy, val_ds, *, max_pairs: int = 512, batch_size: int = 32, 
     """Action and subgoal error of every arm on up to ``max_pairs`` held-out windows of
     ``val_ds`` (a stage-2 window dataset) whose future frame is valid."""
     from wamcore.adapter import MAIN_VIEW
-    from wamcore.data.windows import collate
-    from wamcore.policy.model import Stage2Batch
-    from wamcore.train.stages import _even
+    from wamcore.train.stages import _even, future_batches
     from wamcore.world.health import HealthError, shuffled_partner
 
     unknown = [a for a in arms if a not in ARMS]
@@ -55,14 +53,7 @@ def subgoal_arms(policy, val_ds, *, max_pairs: int = 512, batch_size: int = 32, 
     was = policy.training
     policy.eval()
     try:
-        for lo in range(0, len(idx), batch_size):
-            if sum(len(x) for x in acc["z_hat"]) >= max_pairs:
-                break
-            batch = collate([val_ds[i] for i in idx[lo:lo + batch_size]])
-            s2 = Stage2Batch.from_collated(batch, dev)
-            keep = s2.future_valid.cpu()
-            if not bool(keep.any()):
-                continue
+        for batch, s2, keep in future_batches(val_ds, idx, batch_size, dev, max_pairs):
             out = policy.adapter(s2.obs)
             h_t = policy.encoder(s2.obs.images[MAIN_VIEW])
             h_f = policy.encoder(s2.future_image)

@@ -590,11 +590,28 @@ class Stage2Runner:
         return model.normalizer.to_json()
 
 
+def future_batches(val_ds, idx: list[int], batch_size: int, device, max_pairs: int):
+    """(collated batch, Stage2Batch, keep) for the windows ``idx`` of ``val_ds`` in batches, until
+    ``max_pairs`` windows whose future frame is valid (``keep``) have been given; batches with
+    none are passed over."""
+    from wamcore.data.windows import collate
+
+    given = 0
+    for lo in range(0, len(idx), batch_size):
+        if given >= max_pairs:
+            return
+        batch = collate([val_ds[i] for i in idx[lo:lo + batch_size]])
+        s2 = Stage2Batch.from_collated(batch, device)
+        keep = s2.future_valid.cpu()
+        if bool(keep.any()):
+            given += int(keep.sum())
+            yield batch, s2, keep
+
+
 @torch.no_grad()
 def stage2_health(policy: WorldActionPolicy, val_ds, step: int, health, batch_size: int = 32) -> dict:
     """The stage-2 health report (wamcore.world.health.stage2_report) on held-out windows whose
     future frame is valid: the mapper's z_hat against the frozen teacher's z*, and the subgoal."""
-    from wamcore.data.windows import collate
     from wamcore.world.health import HealthError, shuffled_partner, stage2_report
 
     if val_ds is None or len(val_ds) == 0:
@@ -606,14 +623,7 @@ def stage2_health(policy: WorldActionPolicy, val_ds, step: int, health, batch_si
     was = policy.training
     policy.eval()
     try:
-        for lo in range(0, len(idx), batch_size):
-            if sum(len(x) for x in acc["z_hat"]) >= health.max_pairs:
-                break
-            batch = collate([val_ds[i] for i in idx[lo:lo + batch_size]])
-            s2 = Stage2Batch.from_collated(batch, dev)
-            keep = s2.future_valid.cpu()
-            if not bool(keep.any()):
-                continue
+        for batch, s2, keep in future_batches(val_ds, idx, batch_size, dev, health.max_pairs):
             out = policy.adapter(s2.obs)
             z_hat = policy.mapper(out.latent_action_states.float())
             h_t = policy.encoder(s2.obs.images[MAIN_VIEW])
