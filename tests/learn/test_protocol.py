@@ -444,6 +444,10 @@ def _draw(run: Path, draw: int, policy: dict, replay: dict, val: list[int], eval
             {"name": "replay-nearest"})
     _folder(run / "eval/val/val_heldout/subgoal/step-00004000", val_spec(ROAM, ROAM.val[1]).model_copy(
         update={"trials_per_task": len(val)}), {"libero_object": val}, {"name": "learn-qwen3vl"})
+    if draw == 0:  # the replay on the same val keys
+        _folder(run / "eval/val/val_heldout/replay_nearest_clean", val_spec(ROAM, ROAM.val[1]).model_copy(
+            update={"trials_per_task": len(val), "render_cameras": False}), {"libero_object": [0] * len(val)},
+            {"name": "replay-nearest"})
 
 
 def test_draws_put_each_test_evaluation_beside_its_own_clean_replay(tmp_path, capsys):
@@ -462,8 +466,11 @@ def test_draws_put_each_test_evaluation_beside_its_own_clean_replay(tmp_path, ca
     assert d1["suites"]["libero_object"]["only_replay"] == 1 and d1["test_evaluations"] == 2
     assert got["summary"]["test/libero_object_swap"] == {"draws": 2, "mean": 0.5, "min": 0.25, "max": 0.75}
     assert got["summary"]["val_heldout"]["mean"] == 0.5 and not got["one_test_evaluation_each"]
+    assert d0["val_replay"] == {"val_heldout": [0, 3]} and d1["val_replay"] == {}
+    assert got["summary"]["val_heldout/replay_nearest"] == {"draws": 1, "mean": 0.0, "min": 0.0, "max": 0.0}
     assert main(["learn", "draws", str(tmp_path / "d0"), str(tmp_path / "d1"), "--out", str(tmp_path / "t")]) == 0
     md = capsys.readouterr().out
+    assert "2/3 (replay 0/3)" in md
     assert "one test evaluation per draw: NO" in md and "libero_object_swap: mean 50.0 %, range 25-75 %" in md
     assert json.loads((tmp_path / "t" / "draws.json").read_text())["draws"][0]["val"] == {"val_heldout": [2, 3]}
     (tmp_path / "d2").mkdir()

@@ -43,13 +43,22 @@ def draw_row(run: str | Path, arm: str = "subgoal") -> dict[str, Any]:
     suites = {r["group"]: {"successes": r["successes_b"], "episodes": r["episodes"], "replay": r["successes_a"],
                            "only_policy": r["c_only_b"], "only_replay": r["b_only_a"], "p_value": r["p_value"]}
               for r in cmp["suites"]}
-    val = {}
+    val, val_replay = {}, {}
     step = done[0]["step"]
-    for folder in sorted((run / "eval" / "val").glob(f"val*/{arm}/step-{step:08d}")):
+
+    def count(folder: Path) -> list[int]:
         recs = read_records(folder)
-        val[folder.parent.parent.name] = [sum(bool(r["success"]) for r in recs), len(recs)]
+        return [sum(bool(r["success"]) for r in recs), len(recs)]
+
+    for folder in sorted((run / "eval" / "val").glob(f"val*/{arm}/step-{step:08d}")):
+        name = folder.parent.parent.name
+        val[name] = count(folder)
+        for replay_name in ("replay_nearest_clean", "replay_nearest"):  # the fair baseline on the same val keys
+            if (run / "eval" / "val" / name / replay_name / "eval_spec.json").is_file():
+                val_replay[name] = count(run / "eval" / "val" / name / replay_name)
+                break
     return {"run": str(run), "draw": size.get("draw"), "test_evaluations": len(ledger), "test_folder": str(test),
-            "step": step, "replay_folder": str(replay), "suites": suites, "val": val}
+            "step": step, "replay_folder": str(replay), "suites": suites, "val": val, "val_replay": val_replay}
 
 
 def draws_table(runs: Sequence[str | Path], arm: str = "subgoal") -> dict[str, Any]:
@@ -62,6 +71,10 @@ def draws_table(runs: Sequence[str | Path], arm: str = "subgoal") -> dict[str, A
     for key in sorted({v for r in rows for v in r["val"]}):
         rates = [r["val"][key][0] / r["val"][key][1] for r in rows if key in r["val"] and r["val"][key][1]]
         summary[key] = _spread(rates)
+        replay = [r["val_replay"][key][0] / r["val_replay"][key][1] for r in rows
+                  if key in r.get("val_replay", {}) and r["val_replay"][key][1]]
+        if replay:
+            summary[f"{key}/replay_nearest"] = _spread(replay)
     return {"arm": arm, "draws": rows, "summary": summary,
             "one_test_evaluation_each": all(r["test_evaluations"] == 1 for r in rows)}
 
@@ -83,7 +96,9 @@ def render_markdown(table: dict[str, Any]) -> str:
             x = r["suites"].get(s)
             cells.append(f"{x['successes']}/{x['episodes']} / {x['replay']}/{x['episodes']}, {x['only_policy']} / "
                          f"{x['only_replay']}, p = {x['p_value']:.2g}" if x else "")
-        cells += [f"{r['val'][v][0]}/{r['val'][v][1]}" if v in r["val"] else "" for v in vals]
+        cells += [(f"{r['val'][v][0]}/{r['val'][v][1]}" + (f" (replay {r['val_replay'][v][0]}/{r['val_replay'][v][1]})"
+                                                           if v in r.get("val_replay", {}) else ""))
+                  if v in r["val"] else "" for v in vals]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines += [f"- {k}: mean {100 * v['mean']:.1f} %, range {100 * v['min']:.0f}-{100 * v['max']:.0f} % over "
