@@ -40,6 +40,7 @@ from typing import Any, Literal
 from pydantic import Field, NonNegativeInt, PositiveInt, model_validator
 
 from wamcore.errors import ConfigError
+from wamcore.eval.goals import GoalSpec
 from wamcore.eval.protocol import SlotMap, ValSplit, check_protocol_fields
 from wamcore.io import atomic_write_json
 from wamcore.specs import StrictModel
@@ -141,6 +142,9 @@ class RecipeSize(StrictModel):
     #: which full draw this is: the recording's placement seed and the training seed both move
     #: by it (draw 0 is the size as declared)
     draw: NonNegativeInt = 0
+    #: demonstrations whose goal and instruction name another object of the scene (issue 40,
+    #: wamcore.eval.goals; libero_object_task's pairs never drawn); None: every one the task's own
+    goals: GoalSpec | None = None
 
     @property
     def has_protocol(self) -> bool:
@@ -238,6 +242,7 @@ def record_spec(size: RecipeSize):
     return EvalSpec(suites=(SuiteSpec(name="libero_object", tasks=size.tasks,
                                       max_steps=upstream_max_steps("libero_object")),),
                     trials_per_task=size.demos_per_task, render_size=size.render_size, **extra,
+                    goals=size.goals,
                     policy_image_size=size.image_size, hard_reset=False,
                     placements=PlacementSpec(seed=size.recording_seed, anchored=size.anchored,
                                              yaw_range=size.yaw_range, jitter=size.jitter,
