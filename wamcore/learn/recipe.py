@@ -191,7 +191,8 @@ _CPU_POLICY = {"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
 GRASPABLE = ("alphabet_soup_1", "butter_1", "cream_cheese_1", "milk_1", "salad_dressing_1", "tomato_sauce_1")
 
 SIZES = {
-    # issue 39's protocol, not yet measured: the six graspable objects trade official slots (each
+    # issue 39's protocol (results/learn/roam/draw0: draw 0 on val, 1/20 and 0/20; no test yet):
+    # the six graspable objects trade official slots (each
     # jittered by up to 3 cm) in 3 of 4 demonstrations; the soup never at the butter's slot
     # (libero_object_swap's layout, measured by test) nor at the salad dressing's (measured by
     # val_heldout); the cpu size's recording and training levers otherwise
@@ -229,7 +230,7 @@ SIZES = {
 #: the committed result each named size was measured in (results/learn/...), None where no run
 #: of it is committed yet (tests check both: a measured size gives its result's run config)
 MEASURED = {"cpu": "swap_layouts/record_noise", "cpu_official_style": "final_official_style/constant_lr",
-            "cpu_roam": None, "ci": None}
+            "cpu_roam": "roam/draw0", "ci": None}
 #: the size the results index compares every run with
 DEFAULT_SIZE = "cpu"
 
