@@ -4,25 +4,18 @@ of a failing cell (a real subprocess stands in for train.py), the chosen cell an
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import sys
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"peers_{name}", REPO / "benchmarks" / "peers" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from peer_scripts import load_script
 
 
-grid = _load("grid")
+
+
+grid = load_script("grid")
 
 # Stands in for train.py: logs that it ran, then fails like train.py does when lerobot-train fails,
 # or writes the train_peer.json the sweep reads.

@@ -3,7 +3,6 @@ checks, command and PNG copy; serve_lerobot.py's checkpoint lookup and key maps.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -11,19 +10,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from peer_scripts import load_script
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"peers_{name}", REPO / "benchmarks" / "peers" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
-train = _load("train")
-serve = _load("serve_lerobot")
+train = load_script("train")
+serve = load_script("serve_lerobot")
 
 
 def _run_train(*args: str) -> subprocess.CompletedProcess:
