@@ -85,10 +85,16 @@ def test_unused_protocol_fields_leave_every_committed_eval_spec_as_saved():
     saved = sorted((ROOT / "results" / "learn").rglob("eval_spec.json"))
     assert len(saved) > 20
     for path in saved:
-        dumped = EvalSpec.model_validate(json.loads(path.read_text())).model_dump(mode="json")
-        assert "split" not in dumped, path
-        assert not {"exclude", "require", "slot_radius"} & set(dumped.get("placements") or {}), path
+        raw = json.loads(path.read_text())
+        dumped = EvalSpec.model_validate(raw).model_dump(mode="json")
+        # a protocol field appears only in the specs saved with it (the val splits of issue 39)
+        added = {"split", "goals", "instruction_source"} & (set(dumped) - set(raw))
+        assert not added, (path, added)
+        added = {"exclude", "require", "slot_radius"} & (set(dumped.get("placements") or {})
+                                                         - set(raw.get("placements") or {}))
+        assert not added, (path, added)
     assert "exclude" not in record_spec(SIZES["cpu"]).model_dump(mode="json")["placements"]
+    assert not {"split", "goals", "instruction_source"} & set(record_spec(SIZES["cpu"]).model_dump(mode="json"))
 
 
 # --------------------------------------------------------------------------- splits
