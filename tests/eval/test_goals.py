@@ -6,18 +6,8 @@ import json
 
 import pytest
 
-from wamcore.eval.goals import (
-    GoalError,
-    GoalSpec,
-    candidates,
-    goal_for_trial,
-    held_out_pairs,
-    phrase,
-    rewrite,
-    scene_goal,
-    single_goal,
-)
-from wamcore.eval.libero_env import EvalInputError, _suite, resolve_tasks
+from wamcore.eval.goals import GoalError, GoalSpec, candidates, goal_for_trial, phrase, rewrite, single_goal
+from wamcore.eval.libero_env import EvalInputError, _suite, held_out_pairs, resolve_tasks, scene_goal
 from wamcore.eval.spec import EvalSpec, SuiteSpec
 
 SOUP_SCENE = "pick_up_the_alphabet_soup_and_place_it_in_the_basket.bddl"
@@ -95,7 +85,7 @@ def test_the_scripted_expert_puts_the_named_object_in_the_basket(tmp_path):
 
 
 def test_a_recording_that_names_a_held_out_pair_is_refused():
-    from wamcore.eval.goals import recorded_goal_pairs
+    from wamcore.eval.heldout import recorded_goal_pairs
 
     class Recording:
         def __init__(self, episodes):

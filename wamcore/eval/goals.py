@@ -7,12 +7,11 @@ scene: the task's goal predicate and its instruction are rewritten for that tria
 milk and place it in the basket" in the soup's scene), so the simulator's own success check and
 the scripted demonstrator, which reads the goal, follow it. The (scene, named object) pairs of
 LIBERO-PRO's ``libero_object_task`` are the test of instruction grounding, so no trial draws them.
+What reads LIBERO's files (the held-out pairs, a scene's goal and objects, the check of a spec) is
+in :mod:`wamcore.eval.libero_env`; the check of a recording in :mod:`wamcore.eval.heldout`.
 """
 
 from __future__ import annotations
-
-import json
-from typing import Any
 
 import numpy as np
 from pydantic import Field
@@ -56,17 +55,6 @@ def single_goal(goal_state: list[list[str]], movable: list[str], where: str) -> 
     return pred, target, region
 
 
-def held_out_pairs(suite: str | None) -> set[tuple[str, str]]:
-    """The (BDDL file name, named object) of every task of ``suite``: its scenes keep the base
-    task's file name, and its goal names another object."""
-    if suite is None:
-        return set()
-    from wamcore.eval.libero_env import _suite
-
-    s = _suite(suite)
-    return {(s.get_task(i).bddl_file, obj) for i in range(s.n_tasks) for obj in _task_targets(suite, i)}
-
-
 def candidates(spec: GoalSpec, bddl_file: str, target: str, region: str, movable: list[str],
                held_out: set[tuple[str, str]], where: str) -> list[str]:
     """The objects a trial of this scene may name instead of ``target``."""
@@ -94,12 +82,13 @@ def rewrite(goal_state: list[list[str]], instruction: str, target: str, obj: str
     """The goal and instruction with ``target`` replaced by ``obj``."""
     if obj == target:
         return [list(g) for g in goal_state], instruction
-    said = _named(instruction, target, where)
+    said = target_span(instruction, target, where)
     return ([[obj if a == target else a for a in g] for g in goal_state],
             instruction[:said.start()] + phrase(obj) + instruction[said.end():])
 
 
-def _named(instruction: str, target: str, where: str):
+def target_span(instruction: str, target: str, where: str):
+    """Where ``instruction`` names ``target`` (a regex match), or an error naming the field."""
     import re
 
     found = re.search(rf"\b{re.escape(phrase(target))}\b", instruction)
@@ -107,73 +96,3 @@ def _named(instruction: str, target: str, where: str):
         raise GoalError(f"goals: the instruction of {where} ({instruction!r}) does not name its target as "
                         f"{phrase(target)!r}, so it cannot be rewritten to name another object")
     return found
-
-
-def recorded_goal_pairs(dataset, held_out_suite: str = HELD_OUT_SUITE) -> list[str]:
-    """The episodes of a recording that name a held-out (scene, object) pair of ``held_out_suite``
-    (``suite/task/trial names object``); episodes recorded without ``goals`` name their task's
-    own target, which is checked as well. Episodes without a ``suite`` (not recorded from LIBERO)
-    name no scene and are passed over."""
-    from wamcore.eval.libero_env import _suite, _suite_names
-
-    held = held_out_pairs(held_out_suite)
-    known = set(_suite_names())
-    files: dict[tuple[str, int], str] = {}
-    hits = []
-    for e in dataset.episodes:
-        if "suite" not in e:
-            continue
-        suite, task = str(e["suite"]), int(e.get("task_id", -1))
-        if (suite, task) not in files:
-            if suite not in known:
-                raise ValueError(f"{getattr(dataset, 'root', 'recording')}: episode {e.get('key', '?')} names the "
-                                 f"suite {suite!r}, which LIBERO does not have")
-            files[(suite, task)] = _suite(suite).get_task(task).bddl_file
-        named = json.loads(e["goal_objects"]) if "goal_objects" in e else None
-        if named is None:  # the task's own goal
-            named = _task_targets(suite, task)
-        hits += [f"{suite}/{task}/{e.get('trial', '?')} names {o}" for o in named if (files[(suite, task)], o) in held]
-    return hits
-
-
-def _task_targets(suite: str, task: int) -> list[str]:
-    import os
-    import re
-
-    from libero.libero import get_libero_path
-
-    from wamcore.eval.libero_env import _suite
-
-    t = _suite(suite).get_task(task)
-    with open(os.path.join(get_libero_path("bddl_files"), t.problem_folder, t.bddl_file)) as f:
-        text = f.read()
-    return re.findall(r"\((?:In|On)\s+(\S+)\s", text[text.index("(:goal"):], flags=re.IGNORECASE)
-
-
-def scene_goal(task) -> tuple[list[list[str]], list[str]]:
-    """(goal predicates, movable objects) of a LIBERO task, from its BDDL file (no simulator)."""
-    import os
-
-    from libero.libero import get_libero_path
-    from libero.libero.envs.bddl_utils import robosuite_parse_problem
-
-    pp = robosuite_parse_problem(os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file))
-    movable = [o for names in pp["objects"].values() for o in names]
-    return [[str(a) for a in g] for g in pp["goal_state"]], movable
-
-
-def check_goals(spec, refs) -> None:
-    """Every task of the spec can take the goal override (``spec.goals``), before anything runs:
-    its goal is one object put somewhere, and it has an object to name that is not held out."""
-    from wamcore.eval.libero_env import _suite
-
-    if spec.goals is None:
-        return
-    held = held_out_pairs(spec.goals.held_out)
-    for ref in refs:
-        task = _suite(ref.suite).get_task(ref.task)
-        where = f"{ref.suite} task {ref.task}"
-        goal, movable = scene_goal(task)
-        _, target, region = single_goal(goal, movable, where)
-        candidates(spec.goals, task.bddl_file, target, region, movable, held, where)
-        _named(ref.instruction, target, where)

@@ -4,11 +4,13 @@ placement draws and the comparison itself)."""
 
 from __future__ import annotations
 
+import json
 from typing import Any, Sequence
 
 import numpy as np
 
 from wamcore.data.lerobot import LeRobotDataset
+from wamcore.eval.goals import HELD_OUT_SUITE
 from wamcore.eval.libero_env import LiberoTaskEnv
 from wamcore.eval.placements import (
     COINCIDE_TOL,
@@ -78,8 +80,6 @@ def check_heldout(dataset_root, eval_suites: Sequence[str] = EVAL_SUITES, tol: f
     """Compare every recorded placement of ``dataset_root`` with the official init states of the
     same task in ``eval_suites``, and every episode's goal with the (scene, named object) pairs of
     ``libero_object_task`` (wamcore.eval.goals). ``ok`` is true when nothing coincides."""
-    from wamcore.eval.goals import HELD_OUT_SUITE, recorded_goal_pairs
-
     ds = LeRobotDataset(dataset_root)
     rec = recorded_placements(ds)
     goal_hits = recorded_goal_pairs(ds, HELD_OUT_SUITE)
@@ -99,3 +99,28 @@ def check_heldout(dataset_root, eval_suites: Sequence[str] = EVAL_SUITES, tol: f
             "median_distance_to_eval_m": float(np.median(list(nearest.values()))) if nearest else None}
 
 
+def recorded_goal_pairs(dataset, held_out_suite: str = HELD_OUT_SUITE) -> list[str]:
+    """The episodes of a recording that name a held-out (scene, object) pair of ``held_out_suite``
+    (``suite/task/trial names object``); episodes recorded without ``goals`` name their task's
+    own target, which is checked as well. Episodes without a ``suite`` (not recorded from LIBERO)
+    name no scene and are passed over."""
+    from wamcore.eval.libero_env import _suite, _suite_names, held_out_pairs, task_targets
+
+    held = held_out_pairs(held_out_suite)
+    known = set(_suite_names())
+    files: dict[tuple[str, int], str] = {}
+    hits = []
+    for e in dataset.episodes:
+        if "suite" not in e:
+            continue
+        suite, task = str(e["suite"]), int(e.get("task_id", -1))
+        if (suite, task) not in files:
+            if suite not in known:
+                raise ValueError(f"{getattr(dataset, 'root', 'recording')}: episode {e.get('key', '?')} names the "
+                                 f"suite {suite!r}, which LIBERO does not have")
+            files[(suite, task)] = _suite(suite).get_task(task).bddl_file
+        named = json.loads(e["goal_objects"]) if "goal_objects" in e else None
+        if named is None:  # the task's own goal
+            named = task_targets(suite, task)
+        hits += [f"{suite}/{task}/{e.get('trial', '?')} names {o}" for o in named if (files[(suite, task)], o) in held]
+    return hits

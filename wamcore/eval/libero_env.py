@@ -105,7 +105,7 @@ def resolve_tasks(spec: EvalSpec) -> list[TaskRef]:
             refs.append(TaskRef(suite=s.name, task=idx, name=task.name,
                                 instruction=task_instruction(task, s.name, spec.instruction_source)))
     if spec.goals is not None:  # a goal override the scene cannot take fails before anything runs
-        from wamcore.eval.goals import GoalError, check_goals
+        from wamcore.eval.goals import GoalError
 
         try:
             check_goals(spec, refs)
@@ -162,10 +162,10 @@ class LiberoTaskEnv:
 
             e = self.env.env
             base = [[str(a) for a in g] for g in e.parsed_problem["goal_state"]]
-            _, movable = goals.scene_goal(t)
+            _, movable = scene_goal(t)
             _, target, region = goals.single_goal(base, movable, self._where)
             pool = goals.candidates(spec.goals, t.bddl_file, target, region, movable,
-                                    goals.held_out_pairs(spec.goals.held_out), self._where)
+                                    held_out_pairs(spec.goals.held_out), self._where)
             self._goal = (base, self.instruction, target, pool)
         if spec.placements is not None:  # recording from wide placements instead of the official states
 
@@ -376,3 +376,56 @@ def postprocess_action(action: np.ndarray, spec: EvalSpec) -> np.ndarray:
     if spec.binarize_gripper:
         a[-1] = 1.0 if a[-1] > 0 else -1.0
     return a
+
+
+# --------------------------------------------------------------------------- goal overrides (wamcore.eval.goals)
+
+
+def held_out_pairs(suite: str | None) -> set[tuple[str, str]]:
+    """The (BDDL file name, named object) of every task of ``suite``: its scenes keep the base
+    task's file name, and its goal names another object."""
+    if suite is None:
+        return set()
+    s = _suite(suite)
+    return {(s.get_task(i).bddl_file, obj) for i in range(s.n_tasks) for obj in task_targets(suite, i)}
+
+
+def task_targets(suite: str, task: int) -> list[str]:
+    import os
+    import re
+
+    from libero.libero import get_libero_path
+
+    t = _suite(suite).get_task(task)
+    with open(os.path.join(get_libero_path("bddl_files"), t.problem_folder, t.bddl_file)) as f:
+        text = f.read()
+    return re.findall(r"\((?:In|On)\s+(\S+)\s", text[text.index("(:goal"):], flags=re.IGNORECASE)
+
+
+def scene_goal(task) -> tuple[list[list[str]], list[str]]:
+    """(goal predicates, movable objects) of a LIBERO task, from its BDDL file (no simulator)."""
+    import os
+
+    from libero.libero import get_libero_path
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    pp = robosuite_parse_problem(os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file))
+    movable = [o for names in pp["objects"].values() for o in names]
+    return [[str(a) for a in g] for g in pp["goal_state"]], movable
+
+
+def check_goals(spec, refs) -> None:
+    """Every task of the spec can take the goal override (``spec.goals``), before anything runs:
+    its goal is one object put somewhere, and it has an object to name that is not held out."""
+    from wamcore.eval.goals import candidates, single_goal, target_span
+
+    if spec.goals is None:
+        return
+    held = held_out_pairs(spec.goals.held_out)
+    for ref in refs:
+        task = _suite(ref.suite).get_task(ref.task)
+        where = f"{ref.suite} task {ref.task}"
+        goal, movable = scene_goal(task)
+        _, target, region = single_goal(goal, movable, where)
+        candidates(spec.goals, task.bddl_file, target, region, movable, held, where)
+        target_span(ref.instruction, target, where)
