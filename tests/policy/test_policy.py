@@ -134,3 +134,35 @@ def test_expert_views_feed_the_wrist_features_to_the_expert():
         tiny_policy_config("qwen35", expert_views=("main",))
     with pytest.raises(ValueError, match="expert_views"):
         tiny_policy_config("qwen35", expert_views=("side",))
+
+
+def _trained_looking(pol):
+    """The expert's zero-initialised output layers filled, so its velocity is not zero everywhere."""
+    gen = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        for p in pol.expert.parameters():
+            if not p.any():
+                p.copy_(0.1 * torch.randn(p.shape, generator=gen))
+    return pol
+
+
+def test_an_expert_that_reads_no_state_ignores_it_and_other_widths_are_refused():
+    """expert.state_dim 0 with action.state_dim 8: the world model keeps its state head, the
+    expert has no state input, and the chunk does not move with the state; any other width than
+    0 or action.state_dim names both fields."""
+    cfg = tiny_policy_config("qwen35", expert={"state_dim": 0})
+    assert (cfg.expert.state_dim, cfg.action.state_dim, cfg.world.state_dim) == (0, 8, 8)
+    torch.manual_seed(0)
+    pol = _trained_looking(WorldActionPolicy(cfg).eval())
+    assert pol.expert.state_in is None and pol.world.state_head is not None
+    noise = torch.randn(2, 8, 7, generator=torch.Generator().manual_seed(1))
+    a = pol.predict(_obs(), torch.zeros(2, 8), noise=noise)
+    b = pol.predict(_obs(), torch.randn(2, 8), noise=noise)
+    assert torch.equal(a, b)
+    reads = _trained_looking(WorldActionPolicy(tiny_policy_config("qwen35")).eval())  # the default reads it
+    assert not torch.equal(reads.predict(_obs(), torch.zeros(2, 8), noise=noise),
+                           reads.predict(_obs(), torch.randn(2, 8), noise=noise))
+    data = tiny_policy_config().model_dump()
+    data["expert"]["state_dim"] = 3
+    with pytest.raises(ConfigError, match=r"expert.state_dim=3 contradicts action.state_dim=8 \(expected 8, or 0"):
+        PolicyConfig.from_dict(data)

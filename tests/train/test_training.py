@@ -172,3 +172,24 @@ def test_checkpoint_from_another_architecture_is_an_error_naming_the_file(synthe
     other = Stage2Runner().build(run_factory(synthetic_dataset, tmp_path / "o", adapter="minicpmv"), run.stage2)
     with pytest.raises(CheckpointError, match=r"model.safetensors: does not fit this architecture"):
         load_into(other, open_checkpoint(ckpt).weights(), ckpt / "model.safetensors")
+
+
+def test_an_expert_without_state_trains_from_a_stage1_that_read_it(synthetic_dataset, run_factory, tmp_path):
+    """policy.expert.state_dim 0 is a stage-2 lever: stage 1 (the world model, which reads the
+    state) is reused as is, the expert trains without a state input, and the saved policy loads."""
+    from wamcore.export.loader import load_policy
+
+    run = run_factory(synthetic_dataset, tmp_path, stage1={"steps": 2})
+    s1 = train(run, Stage1Runner(), progress=False).final_checkpoint
+    run2 = run_factory(synthetic_dataset, tmp_path, stage1={"steps": 2},
+                       stage2={"steps": 2, "init_from": str(s1), "output_dir": str(tmp_path / "nostate")})
+    data = run2.model_dump(mode="json")
+    data["policy"]["expert"]["state_dim"] = 0
+    run2 = type(run2).model_validate(data)
+    result = train(run2, Stage2Runner(), progress=False)
+    assert torch.isfinite(torch.tensor(result.last_metrics["flow"]))
+    saved = load_file(str(result.final_checkpoint / "model.safetensors"))
+    assert not any(k.startswith("expert.state_in") for k in saved)
+    assert any(k.startswith("world.state_head") for k in saved)
+    loaded = load_policy(result.final_checkpoint)
+    assert loaded.policy.config.expert.state_dim == 0 and loaded.policy.expert.state_in is None

@@ -31,6 +31,8 @@ class FlowExpertSpec(StrictModel):
     backbone_width: PositiveInt
     feature_dim: PositiveInt = 768
     num_visual_tokens: PositiveInt = 256
+    #: in a policy, action.state_dim (derived) or 0: an expert that reads no proprioceptive state
+    #: and must take where the arm heads from the images (the world model still reads the state)
     state_dim: NonNegativeInt = 0
     time_embed_dim: PositiveInt = 256
     num_integration_steps: PositiveInt = 10

@@ -176,7 +176,6 @@ class PolicyConfig(StrictModel):
             ("expert.num_visual_tokens", self.expert.num_visual_tokens, "world.num_tokens", self.world.num_tokens),
             ("expert.action_dim", self.expert.action_dim, "action.action_dim", self.action.action_dim),
             ("expert.horizon", self.expert.horizon, "action.horizon", self.action.horizon),
-            ("expert.state_dim", self.expert.state_dim, "action.state_dim", self.action.state_dim),
             ("world.state_dim", self.world.state_dim, "action.state_dim", self.action.state_dim),
             ("mapper.core_width", self.mapper.core_width, "core_width", self.core_width),
             ("mapper.latent_dim", self.mapper.latent_dim, "world.latent_dim", self.world.latent_dim),
@@ -185,6 +184,10 @@ class PolicyConfig(StrictModel):
         for a, va, b, vb in checks:
             if va != vb:
                 raise ValueError(f"{a}={va} contradicts {b}={vb}")
+        if self.expert.state_dim not in (0, self.action.state_dim):  # 0: the expert reads no state
+            raise ValueError(f"expert.state_dim={self.expert.state_dim} contradicts action.state_dim="
+                             f"{self.action.state_dim} (expected {self.action.state_dim}, or 0 for an expert "
+                             "that reads no state while the world model still does)")
         w = self.loss.action_weights
         if w is not None and len(w) != self.action.action_dim:
             raise ValueError(f"loss.action_weights has {len(w)} weights, action.action_dim is {self.action.action_dim}")
