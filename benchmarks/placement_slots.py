@@ -1,7 +1,7 @@
 """Which official slot every object of every recorded demonstration took: how often the target
 was shown at each other object's spot, and at the spot LIBERO-PRO's swap suite moves it to.
 
-    .venv/bin/python benchmarks/placement_slots.py DATASET [--task 0] [--out slots.json]
+    .venv/bin/python benchmarks/placement_slots.py DATASET [--task 0] [--out slots.json] [--repeats-out repeats.json]
 
 A slot is the official init state 0 position of an object of ``libero_object``; each recorded
 object is assigned the slot nearest to where it was placed (x-y).
@@ -39,6 +39,16 @@ def slot_table(recorded: Sequence[dict[str, Any]], official: dict[str, Sequence[
             "exact_swap_permutation": sum(r["slots"] == swap_slots for r in rows), "rows": rows}
 
 
+def balanced_repeats(table: dict[str, Any], episodes: Sequence[int]) -> dict[str, int]:
+    """``stage2.sampling.episode_repeats`` that even out the target's slots: each demonstration is
+    listed (most common slot's count / its slot's count) times, rounded, so every slot the target
+    was recorded at is seen about as often. ``episodes``: each row's episode index."""
+    counts = table["target_slot_counts"]
+    top = max(counts.values())
+    rep = {str(e): max(1, round(top / counts[r["slots"][table["target"]]])) for e, r in zip(episodes, table["rows"])}
+    return {e: n for e, n in rep.items() if n > 1}
+
+
 def main(argv: list[str] | None = None) -> int:
     from wamcore.data.lerobot import LeRobotDataset
     from wamcore.eval.heldout import describe, official_spec
@@ -49,8 +59,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dataset", type=Path)
     p.add_argument("--task", type=int, default=0)
     p.add_argument("--out", type=Path)
+    p.add_argument("--repeats-out", type=Path, help="write balanced stage2.sampling.episode_repeats (JSON) here")
     args = p.parse_args(argv)
-    rec = [r for r in recorded_placements(LeRobotDataset(args.dataset)) if r["task"] == args.task]
+    ds = LeRobotDataset(args.dataset)
+    mine = [i for i, r in enumerate(recorded_placements(ds)) if r["task"] == args.task]
+    rec = [recorded_placements(ds)[i] for i in mine]
     official = describe(official_spec("libero_object", args.task), "libero_object", args.task)["poses"][0]
     swap = describe(official_spec("libero_object_swap", args.task), "libero_object_swap", args.task)["poses"][0]
     table = slot_table(rec, official, swap)
@@ -61,6 +74,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{table['exact_swap_permutation']}")
     if args.out:
         atomic_write_json(args.out, table)
+    if args.repeats_out:
+        repeats = balanced_repeats(table, [int(ds.episodes[i]["index"]) for i in mine])
+        atomic_write_json(args.repeats_out, repeats)
+        print(f"\nepisode repeats (stage2.sampling.episode_repeats): {len(repeats)} episodes listed more than once, "
+              f"counts {dict(sorted(Counter(repeats.values()).items()))}")
     return 0
 
 

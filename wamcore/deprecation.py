@@ -64,6 +64,8 @@ IMPLIED_BY_ABSENCE: dict[str, Any] = {
     "train.world_from": None,
     # 12-25: instruction variation in stage 2
     "train.instructions.pattern": None, "train.instructions.templates": [], "train.instructions.probability": 0.0,
+    # 12-25: per-episode repeats in sampling (issue 39's balanced layouts)
+    "train.sampling.episode_repeats": {},
 }
 
 

@@ -76,7 +76,8 @@ def test_sampling_changes_training_only_when_configured(synthetic_dataset, run_f
     assert same["loss"] == plain["loss"]
     assert weighted["loss"] != plain["loss"]
     saved = json.loads((tmp_path / "c" / "stage2" / "run_config.json").read_text())
-    assert saved["stage2"]["sampling"] == {"start_frames": 6, "start_weight": 4, "at_gripper_changes": False}
+    assert saved["stage2"]["sampling"] == {"start_frames": 6, "start_weight": 4, "at_gripper_changes": False,
+                                           "episode_repeats": {}}
 
 
 def test_a_setting_that_cannot_apply_is_an_error_naming_the_field(synthetic_dataset):
@@ -101,3 +102,32 @@ def test_a_config_saved_before_sampling_existed_resumes_as_uniform_sampling():
                                                 "train.sampling.start_weight": [1, 3]}
     assert config_changes(before, {"train": {"steps": 4, "sampling": {"at_gripper_changes": True}}}) == {
         "train.sampling.at_gripper_changes": [False, True]}
+
+
+@pytest.mark.parametrize("kind", ["windows", "pairs"])
+def test_episode_repeats_list_each_episode_that_many_times_and_multiply_the_start_weight(synthetic_dataset, kind):
+    ds = LeRobotDataset(synthetic_dataset)
+    base = (ChunkWindowDataset(ds, horizon=4, delta=3) if kind == "windows" else FramePairDataset(ds, delta=3))
+    eps, t = base.episode_indices(), base.frame_indices()
+    wrapped = StartOversampled(base, start_frames=0, start_weight=1, episode_repeats={1: 3})
+    counts = Counter(wrapped.index.tolist())
+    assert all(counts[i] == (3 if eps[i] == 1 else 1) for i in range(len(base)))
+    both = StartOversampled(base, start_frames=5, start_weight=2, episode_repeats={0: 2, 2: 4})
+    counts = Counter(both.index.tolist())
+    want = {0: 2, 1: 1, 2: 4}
+    assert all(counts[i] == want[int(eps[i])] * (2 if t[i] < 5 else 1) for i in range(len(base)))
+    j = int(np.nonzero(both.index == 5)[0][0])
+    assert both[j]["actions"].equal(base[5]["actions"])
+
+
+def test_episode_repeats_that_cannot_apply_are_an_error_naming_the_field(synthetic_dataset):
+    base = ChunkWindowDataset(LeRobotDataset(synthetic_dataset), horizon=4, delta=3)
+    with pytest.raises(WindowConfigError, match=r"stage2.sampling.episode_repeats: episodes \[7\] are not in the "
+                                                r"recording \(3 episodes\)"):
+        StartOversampled(base, 0, 1, episode_repeats={7: 2, 1: 2}, field="stage2.sampling")
+    with pytest.raises(WindowConfigError, match=r"stage2.sampling.episode_repeats: list does not say which episode"):
+        StartOversampled([1, 2, 3], 0, 1, episode_repeats={0: 2}, field="stage2.sampling")
+    with pytest.raises(pydantic.ValidationError, match="episode_repeats"):
+        SamplingSpec(episode_repeats={0: 0})
+    spec = SamplingSpec.model_validate({"episode_repeats": {"3": 2}})  # JSON keys are strings
+    assert spec.episode_repeats == {3: 2} and spec.enabled

@@ -202,6 +202,10 @@ class ChunkWindowDataset(torch.utils.data.Dataset):
         """The frame t of every sample, in sample order."""
         return self._t
 
+    def episode_indices(self) -> np.ndarray:
+        """The episode of every sample, in sample order."""
+        return self._ep
+
     def frames_since_phase_start(self) -> np.ndarray:
         """Per sample: frames since its episode's start or the gripper command's last change of sign."""
         return _since_phase_start(self.ds, self.config.action_key, self._ep, self._t)
@@ -285,6 +289,10 @@ class FramePairDataset(torch.utils.data.Dataset):
         """The frame t of every pair, in sample order."""
         return self._t
 
+    def episode_indices(self) -> np.ndarray:
+        """The episode of every pair, in sample order."""
+        return self._ep
+
     def frames_since_phase_start(self) -> np.ndarray:
         """Per pair: frames since its episode's start or the gripper command's last change of sign."""
         return _since_phase_start(self.ds, self.action_key, self._ep, self._t)
@@ -320,22 +328,43 @@ class FramePairDataset(torch.utils.data.Dataset):
 class StartOversampled(torch.utils.data.Dataset):
     """``dataset`` with every sample less than ``start_frames`` frames after its episode's start
     (or, with ``at_gripper_changes``, after the gripper command's last change of sign) listed
-    ``start_weight`` times: an epoch then draws each of them that many times as often."""
+    ``start_weight`` times, and every sample of episode e ``episode_repeats[e]`` times more (the
+    two multiply): an epoch then draws each of them that many times as often."""
 
     def __init__(self, dataset: torch.utils.data.Dataset, start_frames: int, start_weight: int,
-                 at_gripper_changes: bool = False, field: str = "sampling"):
-        method = "frames_since_phase_start" if at_gripper_changes else "frame_indices"
-        since = getattr(dataset, method, None)
-        if since is None:
-            what = "at_gripper_changes" if at_gripper_changes else "start_frames"
-            raise WindowConfigError(f"{field}.{what}: {type(dataset).__name__} does not say where each sample is "
-                                    f"in its episode (no {method}())")
-        if start_frames < 1 or start_weight < 1:
-            raise WindowConfigError(f"{field}: start_frames={start_frames} and start_weight={start_weight} "
-                                    "must both be positive")
-        early = np.asarray(since()) < start_frames
+                 at_gripper_changes: bool = False, field: str = "sampling",
+                 episode_repeats: Mapping[int, int] | None = None):
+        if start_frames < 0 or start_weight < 1:
+            raise WindowConfigError(f"{field}: start_frames={start_frames} must be >= 0 and "
+                                    f"start_weight={start_weight} positive")
+        weight = np.ones(len(dataset), dtype=np.int64)
+        if start_frames > 0 and start_weight > 1:
+            method = "frames_since_phase_start" if at_gripper_changes else "frame_indices"
+            since = getattr(dataset, method, None)
+            if since is None:
+                what = "at_gripper_changes" if at_gripper_changes else "start_frames"
+                raise WindowConfigError(f"{field}.{what}: {type(dataset).__name__} does not say where each sample "
+                                        f"is in its episode (no {method}())")
+            weight *= np.where(np.asarray(since()) < start_frames, start_weight, 1)
+        if episode_repeats:
+            episodes = getattr(dataset, "episode_indices", None)
+            if episodes is None:
+                raise WindowConfigError(f"{field}.episode_repeats: {type(dataset).__name__} does not say which "
+                                        "episode each sample is from (no episode_indices())")
+            eps = np.asarray(episodes())
+            recorded = getattr(getattr(dataset, "ds", None), "num_episodes", None)
+            bad = sorted(int(e) for e in episode_repeats if int(e) < 0 or (recorded is not None and int(e) >= recorded))
+            if bad:
+                raise WindowConfigError(f"{field}.episode_repeats: episodes {bad} are not in the recording "
+                                        f"({recorded} episodes)")
+            if any(int(r) < 1 for r in episode_repeats.values()):
+                raise WindowConfigError(f"{field}.episode_repeats: every repeat count must be a positive integer")
+            rep = np.ones(int(max(eps.max(initial=0), max(int(e) for e in episode_repeats))) + 1, dtype=np.int64)
+            for e, r in episode_repeats.items():
+                rep[int(e)] = int(r)
+            weight *= rep[eps]
         self.dataset = dataset
-        self.index = np.repeat(np.arange(len(early), dtype=np.int64), np.where(early, start_weight, 1))
+        self.index = np.repeat(np.arange(len(weight), dtype=np.int64), weight)
 
     def __len__(self) -> int:
         return len(self.index)

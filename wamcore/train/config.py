@@ -162,10 +162,13 @@ class SamplingSpec(StrictModel):
     #: count the frames from the gripper command's last change of sign too (the action's last
     #: dimension), not only from the episode's start: the carry after a grasp starts a phase
     at_gripper_changes: bool = False
+    #: episode index -> how many times its samples are listed (others once; multiplies the start
+    #: weight): evens out how often each layout is seen when a recording shows some more than others
+    episode_repeats: dict[NonNegativeInt, PositiveInt] = {}
 
     @property
     def enabled(self) -> bool:
-        return self.start_frames > 0 and self.start_weight > 1
+        return (self.start_frames > 0 and self.start_weight > 1) or bool(self.episode_repeats)
 
 
 class EmaSpec(StrictModel):

@@ -235,7 +235,8 @@ def train(run: RunConfig, runner: StageRunner, *, stop_after: int | None = None,
     train_ds, _ = runner.datasets(run)
     if spec.sampling.enabled:
         train_ds = StartOversampled(train_ds, spec.sampling.start_frames, spec.sampling.start_weight,
-                                    spec.sampling.at_gripper_changes, field=f"{runner.kind}.sampling")
+                                    spec.sampling.at_gripper_changes, field=f"{runner.kind}.sampling",
+                                    episode_repeats=spec.sampling.episode_repeats)
     configs = _configs(run, runner, spec)
     groups = runner.optimizer_groups(model, spec)
     names = {id(p): n for n, p in model.named_parameters()}
