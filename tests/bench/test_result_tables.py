@@ -91,6 +91,8 @@ def test_placement_slots_assigns_each_object_its_nearest_official_spot():
     assert t["target_slot_counts"] == {"alphabet_soup_1": 1, "butter_1": 2}
     assert [r["shuffled"] for r in t["rows"]] == [False, True, True]
     assert t["target_at_swap_slot"] == 2 and t["exact_swap_permutation"] == 1
+    # balancing: the lone demonstration at the soup's own slot is listed twice (2 / 1), the others once
+    assert slots.balanced_repeats(t, [5, 6, 7]) == {"5": 2}
 
 
 def test_probe_first_chunk_scores_each_layout_by_the_nearer_mean():
