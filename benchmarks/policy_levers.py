@@ -89,11 +89,11 @@ def main(argv: list[str] | None = None) -> int:
         if off:
             raise SystemExit(f"{args.levers}: rows not evaluated on a {args.split!r} split: {off}")
     suites = sorted({s for t in table for s in t["suites"]})
-    head = (["lever", "what"] + suites + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
+    head = (["lever", "what", "split"] + [f"{s} (successes / episodes)" for s in suites] + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
              "open-loop error / mean-action's (translation, rotation, gripper)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
-        cells = [t["name"], t["what"]]
+        cells = [t["name"], t["what"], t["split"] or "(none: official init states)"]
         for s in suites:
             v = t["suites"].get(s)
             cells.append(f"{v['successes']} / {v['episodes']}" if v else "")
