@@ -62,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats-out", type=Path, help="write balanced stage2.sampling.episode_repeats (JSON) here")
     args = p.parse_args(argv)
     ds = LeRobotDataset(args.dataset)
-    mine = [i for i, r in enumerate(recorded_placements(ds)) if r["task"] == args.task]
-    rec = [recorded_placements(ds)[i] for i in mine]
+    placements = recorded_placements(ds)
+    mine = [i for i, r in enumerate(placements) if r["task"] == args.task]
+    rec = [placements[i] for i in mine]
     official = describe(official_spec("libero_object", args.task), "libero_object", args.task)["poses"][0]
     swap = describe(official_spec("libero_object_swap", args.task), "libero_object_swap", args.task)["poses"][0]
     table = slot_table(rec, official, swap)

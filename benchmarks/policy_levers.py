@@ -89,8 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         if off:
             raise SystemExit(f"{args.levers}: rows not evaluated on a {args.split!r} split: {off}")
     suites = sorted({s for t in table for s in t["suites"]})
-    head = (["lever", "what", "split"] + [f"{s} (successes / episodes)" for s in suites] + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
-             "open-loop error / mean-action's (translation, rotation, gripper)"])
+    head = (["lever", "what", "split"] + [f"{s} (successes / episodes)" for s in suites]
+            + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
+               "open-loop error / mean-action's (translation, rotation, gripper)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
         cells = [t["name"], t["what"], t["split"] or "(none: official init states)"]

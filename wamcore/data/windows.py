@@ -359,10 +359,8 @@ class StartOversampled(torch.utils.data.Dataset):
                                         f"({recorded} episodes)")
             if any(int(r) < 1 for r in episode_repeats.values()):
                 raise WindowConfigError(f"{field}.episode_repeats: every repeat count must be a positive integer")
-            rep = np.ones(int(max(eps.max(initial=0), max(int(e) for e in episode_repeats))) + 1, dtype=np.int64)
-            for e, r in episode_repeats.items():
-                rep[int(e)] = int(r)
-            weight *= rep[eps]
+            repeats = {int(e): int(r) for e, r in episode_repeats.items()}
+            weight *= np.array([repeats.get(int(e), 1) for e in eps], dtype=np.int64)
         self.dataset = dataset
         self.index = np.repeat(np.arange(len(weight), dtype=np.int64), weight)
 
