@@ -17,7 +17,8 @@ nothing more), and the exact McNemar test against the base row on the paired key
 (``wamcore compare``'s; a row with ``"paired": false`` starts from other placements under the same
 keys, so it gets no test against the base, and ``"vs": NAME`` tests it against that row instead),
 and, where a row names one, the open-loop action error of ``wamcore learn open-loop --json-out``
-over the mean-action baseline's. Writes ``levers.json`` and ``levers.md`` into ``--out`` and
+over the mean-action baseline's, and where the records say where the gripper first closed
+(``approach``), how often that was over the target. Writes ``levers.json`` and ``levers.md`` into ``--out`` and
 prints the table. ``--split val``: every row must be evaluated on a validation split (its eval
 spec's ``split`` starts with ``val``; docs/protocol.md), or the table is refused naming the row.
 """
@@ -29,7 +30,7 @@ import json
 import sys
 from pathlib import Path
 
-from wamcore.eval.results import read_records
+from wamcore.eval.results import grasp_summary, read_records
 from wamcore.eval.stats import compare_folders
 from wamcore.io import atomic_write_json, atomic_write_text
 
@@ -57,6 +58,9 @@ def _row(row: dict, base_eval: str | None, evals: dict[str, str]) -> dict:
     out = {"name": row["name"], "what": row.get("what", ""), "eval": str(folder), "split": split,
            "suites": {k: {"successes": v[0], "episodes": v[1]} for k, v in suites.items()},
            "cost_s": cost, "same_training_as": row.get("same_training_as"), "paired": row.get("paired", True)}
+    grasp = grasp_summary(recs)  # evaluations made before records kept the approach have none
+    if grasp is not None:
+        out["grasp"] = grasp
     if row.get("open_loop"):  # wamcore learn open-loop --json-out: error over the mean-action baseline's
         ol = json.loads(Path(row["open_loop"]).read_text())
         out["open_loop_ratio"] = {k: round(v, 3) for k, v in ol["ratio"].items()}
@@ -91,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     suites = sorted({s for t in table for s in t["suites"]})
     head = (["lever", "what", "split"] + [f"{s} (successes / episodes)" for s in suites]
             + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
-               "open-loop error / mean-action's (translation, rotation, gripper)"])
+               "open-loop error / mean-action's (translation, rotation, gripper)",
+               "first close: over the target / beside / never (median x-y cm)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
         cells = [t["name"], t["what"], t["split"] or "(none: official init states)"]
@@ -106,6 +111,10 @@ def main(argv: list[str] | None = None) -> int:
                      ("other placements: not paired" if t["paired"] is False else ""))
         ol = t.get("open_loop_ratio")
         cells.append(f"{ol['translation']:.2f}, {ol['rotation']:.2f}, {ol['gripper']:.2f}" if ol else "")
+        g = t.get("grasp")
+        cells.append(f"{g['closed_over_object']} / {g['closed_beside']} / {g['never_closed']}"
+                     + (f" ({100 * g['median_close_xy_m']:.1f})" if g["median_close_xy_m"] is not None else "")
+                     if g else "")
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     md = "\n".join(lines) + "\n"
     print(md)

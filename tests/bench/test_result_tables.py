@@ -56,6 +56,32 @@ def test_lever_table_compares_each_row_with_the_base(tmp_path):
     assert rows[1]["vs_base"]["p_value"] == pytest.approx(0.6875)
 
 
+def test_the_lever_table_counts_where_the_gripper_first_closed(tmp_path):
+    import shutil
+
+    levers = _load("benchmarks/policy_levers.py")
+    folder = tmp_path / "with_approach"
+    shutil.copytree(A40I / "subgoal" / "step-00003000", folder)
+    recs = [json.loads(line) for line in (folder / "results.jsonl").read_text().splitlines() if line.strip()]
+    for r in recs:  # successes closed over the target, failures 3 cm beside it or never
+        off = [0.004, 0.0, 0.01] if r["success"] else ([0.03, 0.0, 0.02] if r["episode"] % 2 else None)
+        r["approach"] = {"object": "alphabet_soup_1", "min_xy_m": 0.004, "close_step": None if off is None else 40,
+                         "close_offset_m": off}
+    (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    spec = {"base": "learned", "rows": [
+        {"name": "learned", "what": "a40i", "eval": str(A40I / "subgoal" / "step-00003000")},
+        {"name": "kept", "what": "the same records, with approaches", "eval": str(folder)}]}
+    (tmp_path / "levers.json").write_text(json.dumps(spec))
+    assert levers.main([str(tmp_path / "levers.json"), "--out", str(tmp_path / "out")]) == 0
+    rows = json.loads((tmp_path / "out" / "levers.json").read_text())["rows"]
+    wins = sum(r["success"] for r in recs)
+    beside = sum(1 for r in recs if not r["success"] and r["episode"] % 2)
+    assert "grasp" not in rows[0]
+    g = rows[1]["grasp"]
+    assert (g["closed_over_object"], g["closed_beside"], g["never_closed"]) == (wins, beside, len(recs) - wins - beside)
+    assert f"| {wins} / {beside} / {len(recs) - wins - beside} (3.0) |" in (tmp_path / "out" / "levers.md").read_text()
+
+
 def test_a_lever_row_from_other_placements_gets_no_paired_test(tmp_path):
     levers = _load("benchmarks/policy_levers.py")
     spec = {"base": "learned", "rows": [

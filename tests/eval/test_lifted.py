@@ -27,9 +27,19 @@ def test_the_scripted_expert_lifts_what_the_goal_names(tmp_path):
     # and the policy is told what the goal names, not the scene's usual target
     assert soup["instruction"] == "pick up the alphabet soup and place it in the basket"
     assert cheese["instruction"] == "pick the cream cheese and place it in the basket"
+    # the gripper first closed over the goal object: within 2 cm of it in x-y, a few mm above
+    for rec, obj in ((soup, "alphabet_soup_1"), (cheese, "cream_cheese_1")):
+        a = rec["approach"]
+        assert a["object"] == obj and a["close_step"] is not None and a["close_step"] > 10
+        dx, dy, dz = a["close_offset_m"]
+        assert (dx * dx + dy * dy) ** 0.5 < 0.02 and abs(dz) < 0.03
+        assert a["min_xy_m"] <= (dx * dx + dy * dy) ** 0.5 + 1e-4
 
 
 def test_a_policy_that_never_grasps_lifts_nothing(tmp_path):
     run_eval(ZeroPolicy(horizon=8), _spec(max_steps=24), tmp_path / "zero", progress=False)
     for r in read_records(tmp_path / "zero"):
         assert r["lifted"] == [] and r["goal_objects"] and not r["success"]
+        # it never closed, and the gripper stayed where it started, far from the target
+        assert r["approach"]["close_step"] is None and r["approach"]["close_offset_m"] is None
+        assert r["approach"]["object"] == r["goal_objects"][0] and r["approach"]["min_xy_m"] > 0.05, r["approach"]

@@ -10,7 +10,7 @@ from pydantic import ValidationError
 
 from wamcore.eval.keys import parse_shard, shard_keys
 from wamcore.eval.libero_env import postprocess_action, quat_to_axis_angle, resize_with_pad
-from wamcore.eval.results import ResultsError, ResultWriter, prepare_folder, read_records, summarize
+from wamcore.eval.results import ResultsError, ResultWriter, prepare_folder, read_records, summarize, summary_markdown
 from wamcore.eval.spec import EvalSpec, SuiteSpec, get_preset, load_spec, paper_spec
 
 
@@ -82,6 +82,23 @@ def test_summary_counts():
     s = summarize(recs)
     assert s["pooled"] == {"episodes": 5, "successes": 3, "errors": 1, "success_rate": 0.6}
     assert [(t["suite"], t["successes"], t["episodes"]) for t in s["tasks"]] == [("a", 2, 4), ("b", 1, 1)]
+    assert "grasp" not in s  # records written before approaches were kept
+
+
+def test_grasp_summary_reads_where_the_gripper_first_closed():
+    def rec(e, offset):
+        return {"suite": "a", "task": 0, "episode": e, "success": False, "error": None,
+                "approach": {"object": "soup", "min_xy_m": 0.01, "close_step": None if offset is None else 30,
+                             "close_offset_m": offset}}
+
+    recs = [rec(0, [0.003, -0.004, 0.01]), rec(1, [0.03, 0.0, 0.02]), rec(2, [0.0, -0.025, 0.05]), rec(3, None),
+            {"suite": "a", "task": 0, "episode": 4, "success": True, "error": None}]  # an older record: not counted
+    g = summarize(recs)["grasp"]
+    assert (g["episodes"], g["never_closed"], g["closed_over_object"], g["closed_beside"]) == (4, 1, 1, 2)
+    assert g["median_close_xy_m"] == pytest.approx(0.025) and g["median_close_z_m"] == pytest.approx(0.02)
+    assert "1 over it" in summary_markdown(summarize(recs)) and "1 never closed" in summary_markdown(summarize(recs))
+    nothing = summarize([rec(0, None)])["grasp"]
+    assert nothing["never_closed"] == 1 and nothing["median_close_xy_m"] is None
 
 
 def test_axis_angle_and_preprocessing():

@@ -235,6 +235,9 @@ class LiberoTaskEnv:
         for i in range(n):
             obs, _, _, _ = self._run(lambda: self.env.step(self.spec.settle_action), render=render and i == n - 1)
         self._lift_base, self._lift_max, self._lift_first, self._lift_step = self._heights(), {}, {}, 0
+        goal = self.goal_objects()  # after _name_goal: the trial's own goal object
+        self._approach = {"object": goal[0] if goal else None, "min_xy": None, "close_step": None,
+                          "close_offset": None}
         return obs
 
     def _name_goal(self, trial: int) -> None:
@@ -253,6 +256,7 @@ class LiberoTaskEnv:
         """One control step; with on-demand rendering, camera images are in obs only if ``render``."""
         out = self._run(lambda: self.env.step(action), render=render)
         self._track_lift()
+        self._track_approach(action)
         return out
 
     # ------------------------------------------------------------------ which object was lifted
@@ -272,6 +276,33 @@ class LiberoTaskEnv:
                 self._lift_max[name] = rise
             if rise >= LIFT_HEIGHT and name not in self._lift_first:
                 self._lift_first[name] = self._lift_step
+
+    def _track_approach(self, action) -> None:
+        # where the gripper was when it first closed, relative to the goal object: a failed grasp
+        # reads as beside (x-y), above (z) or never closed, instead of only "nothing lifted"
+        state = getattr(self, "_approach", None)
+        if state is None or state["object"] is None:
+            return
+        e = self.env.env
+        eef = np.asarray(e.sim.data.site_xpos[e.robots[0].eef_site_id], dtype=np.float64)
+        offset = eef - np.asarray(e.sim.data.body_xpos[e.obj_body_id[state["object"]]], dtype=np.float64)
+        xy = float(np.hypot(offset[0], offset[1]))
+        if state["min_xy"] is None or xy < state["min_xy"]:
+            state["min_xy"] = xy
+        if state["close_step"] is None and float(np.asarray(action)[-1]) > 0:  # LIBERO: +1 closes
+            state["close_step"], state["close_offset"] = self._lift_step, offset
+
+    def approach(self) -> dict:
+        """The gripper (end-effector site) against the first goal object over the episode: its
+        closest x-y distance (m), and the step and x-y-z offset (m) of the first close command
+        (None: never closed)."""
+        state = getattr(self, "_approach", None) or {"object": None, "min_xy": None, "close_step": None,
+                                                     "close_offset": None}
+        off = state["close_offset"]
+        return {"object": state["object"],
+                "min_xy_m": None if state["min_xy"] is None else round(state["min_xy"], 4),
+                "close_step": state["close_step"],
+                "close_offset_m": None if off is None else [round(float(v), 4) for v in off]}
 
     def lifted(self) -> list[str]:
         """The movable objects raised at least ``LIFT_HEIGHT`` above where the episode started them,

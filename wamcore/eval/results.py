@@ -7,7 +7,9 @@ Every finished episode is one JSON line, appended and fsynced at once, keyed by
 from __future__ import annotations
 
 import json
+import math
 import os
+import statistics
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Iterable
@@ -185,7 +187,31 @@ def summarize(records: list[dict], spec: EvalSpec | None = None) -> dict[str, An
 
         out["expected_episodes"] = expected_keys_count(spec)
     out["complete"] = out.get("expected_episodes") == len(records) if spec is not None else None
+    grasp = grasp_summary(records)
+    if grasp is not None:
+        out["grasp"] = grasp
     return out
+
+
+#: a first close with the gripper this near the goal object in x-y (m) counts as over it: the
+#: scripted demonstrator closes within about 5 mm, the goal objects are 4-7 cm across
+GRASP_RADIUS = 0.02
+
+
+def grasp_summary(records: list[dict]) -> dict[str, Any] | None:
+    """Where the gripper first closed against the goal object (each record's ``approach``): how
+    many episodes never closed, closed over the object (within ``GRASP_RADIUS`` in x-y) or beside
+    it, and the median x-y and z offsets of the first close. None when no record says."""
+    rows = [r["approach"] for r in records if isinstance(r.get("approach"), dict)]
+    if not rows:
+        return None
+    closed = [a["close_offset_m"] for a in rows if a.get("close_offset_m") is not None]
+    xy = sorted(math.hypot(o[0], o[1]) for o in closed)
+    z = sorted(float(o[2]) for o in closed)
+    return {"episodes": len(rows), "never_closed": len(rows) - len(closed),
+            "closed_over_object": sum(d < GRASP_RADIUS for d in xy), "closed_beside": sum(d >= GRASP_RADIUS for d in xy),
+            "median_close_xy_m": round(statistics.median(xy), 4) if xy else None,
+            "median_close_z_m": round(statistics.median(z), 4) if z else None, "radius_m": GRASP_RADIUS}
 
 
 def _pct(x: float | None) -> str:
@@ -208,7 +234,17 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             f"| {t['suite']} | {t['task']} | {t['task_name']} | {_pct(t['success_rate'])} | {t['successes']} | "
             f"{t['episodes']} | {t['errors']} |"
         )
+    g = summary.get("grasp")
+    if g:
+        lines += ["", f"First close of the gripper against the goal object ({g['episodes']} episodes): "
+                  f"{g['closed_over_object']} over it (within {100 * g['radius_m']:.0f} cm in x-y), "
+                  f"{g['closed_beside']} beside it, {g['never_closed']} never closed; median offset "
+                  f"x-y {_cm(g['median_close_xy_m'])}, z {_cm(g['median_close_z_m'])}"]
     return "\n".join(lines) + "\n"
+
+
+def _cm(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} cm"
 
 
 def write_summary(folder: Path) -> dict[str, Any]:

@@ -340,7 +340,8 @@ def run_eval(
                     extra = {**(extra or {}), "state_sha256": payload["state_sha256"],
                              # which objects left the table: adherence when the instruction names another
                              "lifted": payload.get("lifted", []), "goal_objects": payload.get("goal_objects", []),
-                             "instruction": w.job.instruction}
+                             # where the gripper first closed against the goal object (grasp failures)
+                             "approach": payload.get("approach"), "instruction": w.job.instruction}
                     record(w.job, payload["success"], payload["steps"], None, extra)
                     w.job = None
                 else:
