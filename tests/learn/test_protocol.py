@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from wamcore.eval.placements import PlacementSpec, allowed_slots, at_slots, contains_slots
 from wamcore.eval.protocol import (
@@ -413,6 +414,34 @@ def test_the_test_checkpoint_and_the_draw_are_pinned_from_the_first_call(tmp_pat
     with pytest.raises(ConfigError, match=r"size.draw 0 -> 1"):
         run_recipe(out, with_draw(size, 1), steps=("test",), progress=False)
     assert json.loads((out / "recipe.json").read_text())["size"]["test_checkpoint"] == 4
+
+
+def test_the_baseline_step_replays_what_the_size_names():
+    from wamcore.learn.recipe import protocol_baseline_runs
+
+    runs = protocol_baseline_runs(ROAM)  # the fair baseline only: nearest, test and every val set
+    assert [(n, m) for n, m, _ in runs] == [("test/replay_nearest_clean", "nearest"),
+                                            ("val/val_train/replay_nearest_clean", "nearest"),
+                                            ("val/val_heldout/replay_nearest_clean", "nearest")]
+    assert runs[0][2].split == "test" and [r[2].split for r in runs[1:]] == ["val_train", "val_heldout"]
+    both = RecipeSize.model_validate({**ROAM.model_dump(mode="json"), "baseline_replays": ["nearest", "first"]})
+    assert [n for n, _, _ in protocol_baseline_runs(both)][:2] == ["test/replay_nearest_clean", "test/replay_first_clean"]
+    with pytest.raises(ValidationError, match="baseline_replays"):
+        RecipeSize.model_validate({**ROAM.model_dump(mode="json"), "baseline_replays": []})
+    with pytest.raises(ValidationError, match="baseline_replays"):
+        RecipeSize.model_validate({**ROAM.model_dump(mode="json"), "baseline_replays": ["last"]})
+
+
+def test_a_later_call_may_change_which_replays_the_baseline_step_runs(tmp_path):
+    from wamcore.errors import ConfigError
+    from wamcore.learn.recipe import check_same_recipe
+
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps({"size": ROAM.model_dump(mode="json"), "backbone": "qwen3vl", "overrides": []}))
+    both = {**ROAM.model_dump(mode="json"), "baseline_replays": ["nearest", "first"]}
+    check_same_recipe(path, {"size": both, "backbone": "qwen3vl", "overrides": []})  # evaluation only: allowed
+    with pytest.raises(ConfigError, match="size.demos_per_task"):
+        check_same_recipe(path, {"size": {**both, "demos_per_task": 81}, "backbone": "qwen3vl", "overrides": []})
 
 
 def test_the_lever_table_refuses_a_row_off_the_validation_split(tmp_path, capsys):

@@ -120,6 +120,10 @@ class RecipeSize(StrictModel):
     video_fps: PositiveInt = 5
     #: overrides of the cpu policy preset (sections merge), e.g. {"expert": {"layers": 6}}
     policy: dict[str, Any] = Field(default_factory=dict)
+    #: the blind replays the baseline step evaluates on the test keys: ``nearest`` (the recorded
+    #: demonstration from the placement nearest the episode's, the fair memorisation baseline) and
+    #: ``first`` (always the first demonstration); validation sets get ``nearest`` only
+    baseline_replays: tuple[Literal["nearest", "first"], ...] = Field(default=("nearest", "first"), min_length=1)
     #: stage 2 draws the samples at an episode's first ``stage2_start_frames`` frames
     #: ``stage2_start_weight`` times as often as the rest (``stage2.sampling``; 0: uniform)
     stage2_start_frames: int = Field(default=0, ge=0)
@@ -202,6 +206,9 @@ SIZES = {
                            stage2_steps=4000, checkpoint_every=500, stage2_schedule="constant",
                            eval_checkpoints=(2000,), ema_decay=0.999, stage2_start_frames=24, stage2_start_weight=4,
                            policy=_CPU_POLICY,
+                           # the fair baseline only: the first demonstration's replay took 100 of
+                           # draw 0's 240 baseline episodes (about 23 of its 56 minutes)
+                           baseline_replays=("nearest",),
                            held_out=(SlotMap(name="swap", slots={"alphabet_soup_1": "butter_1"}, measured_by="test"),
                                      SlotMap(name="soup_at_salad_dressing",
                                              slots={"alphabet_soup_1": "salad_dressing_1"}, measured_by="val")),
@@ -419,7 +426,16 @@ def with_draw(size: RecipeSize, draw: int) -> RecipeSize:
 
 
 #: size fields a later call may change: they choose what is evaluated, not what is recorded or trained
-EVAL_ONLY_SIZE_FIELDS = frozenset({"eval_checkpoints", "curve_trials", "video_fps", "sim_workers", "num_workers"})
+EVAL_ONLY_SIZE_FIELDS = frozenset({"eval_checkpoints", "curve_trials", "video_fps", "sim_workers", "num_workers",
+                                   "baseline_replays"})
+
+
+def protocol_baseline_runs(size: RecipeSize) -> list[tuple[str, str, Any]]:
+    """The blind replays of a protocol size's baseline step: (results folder under eval/, replay
+    mode, eval spec): each of ``baseline_replays`` on the test keys, the nearest on every val set."""
+    suffix = "_clean" if size.record_noise is not None else ""
+    runs = [(f"test/replay_{m}{suffix}", m, test_spec(size)) for m in size.baseline_replays]
+    return runs + [(f"val/{v.name}/replay_nearest{suffix}", "nearest", val_spec(size, v)) for v in size.val]
 
 
 def check_same_recipe(path: Path, recipe: dict[str, Any]) -> None:
@@ -663,11 +679,8 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             source = out / ("dataset_clean" if cfg.record_noise is not None else "dataset")
             if not source.is_dir():
                 raise RuntimeError(f"{source}: no clean recording for the replay baseline; run --steps record_clean")
-            suffix = "_clean" if cfg.record_noise is not None else ""
-            runs = [(f"test/replay_{m}{suffix}", m, test_spec(cfg)) for m in ("nearest", "first")]
-            runs += [(f"val/{v.name}/replay_nearest{suffix}", "nearest", val_spec(cfg, v)) for v in cfg.val]
             rows = {}
-            for name, mode, use in runs:
+            for name, mode, use in protocol_baseline_runs(cfg):
                 policy = ReplayPolicy(source, mode, horizon=use.actions_per_chunk)
                 rows[name] = run_eval(policy, use.model_copy(update={"render_cameras": False}), out / "eval" / name,
                                       workers=cfg.sim_workers, progress=progress, mujoco_gl=mujoco_gl,
@@ -681,7 +694,7 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
 
         def baselines():
             rows = {}
-            for mode in ("nearest", "first"):
+            for mode in cfg.baseline_replays:
                 policy = ReplayPolicy(out / "dataset", mode, horizon=spec.actions_per_chunk)
                 blind = spec.model_copy(update={"render_cameras": False})
                 rows[mode] = run_eval(policy, blind, out / "eval" / f"replay_{mode}", workers=cfg.sim_workers,
