@@ -171,6 +171,17 @@ def test_cli_drops_failures_by_default(tmp_path, capsys):
     assert "record.keep_failures" in capsys.readouterr().err
 
 
+def test_cli_records_without_cameras(tmp_path, capsys):
+    out = tmp_path / "ds"
+    assert main(["record", "--policy", "scripted", "--preset", "smoke", "--tasks", "0", "--keep-failures",
+                 "--no-cameras", "--out", str(out), "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 16
+    ds = LeRobotDataset(out)
+    assert ds.num_episodes == 1 and ds.video_keys == [] and LIBERO_MAIN not in ds.features
+    saved = json.loads((out / RECORD_FILE).read_text())
+    assert saved["eval_spec"]["render_cameras"] is False and saved["record"]["cameras"] is False
+
+
 def test_bad_input_names_the_field(tmp_path, capsys):
     out = tmp_path / "ds"
     assert main(["record", "--policy", "scripted", "--preset", "smoke", "--suites", "libero_nope",
@@ -253,3 +264,29 @@ def test_noise_settings_that_cannot_apply_are_errors(tmp_path):
     assert np.all(np.abs(one) <= 1) and one[6] == 1.0 and not np.allclose(one[:6], a[:6])
     other = noisy_action(a, {"std": [0.5] * 6 + [0.0], "seed": 1}, job, 6, spec)
     assert not np.allclose(other, one)
+
+
+def test_a_recording_without_cameras_keeps_the_same_actions_states_and_placements(tmp_path):
+    """RecordOptions.cameras=false (the clean recording the replay baseline reads): nothing is
+    rendered or stored, and the episode is the one a recording with cameras makes, bit for bit."""
+    from wamcore.eval.placements import recorded_placements
+    from wamcore.eval.policies import ReplayPolicy
+
+    spec = _spec((0,), max_steps=24)
+    record_dataset(make_scripted_policy(), spec, tmp_path / "seen", options=RecordOptions(keep_failures=True),
+                   progress=False)
+    blind_spec = spec.model_copy(update={"render_cameras": False})
+    opts = RecordOptions(keep_failures=True, cameras=False)
+    with pytest.raises(EvalInputError, match="render_cameras=false"):  # a spec that would render for nothing
+        record_dataset(make_scripted_policy(), spec, tmp_path / "blind", options=opts, progress=False)
+    result = record_dataset(make_scripted_policy(), blind_spec, tmp_path / "blind", options=opts, progress=False)
+    assert result["recorded"] == 1
+    seen, blind = LeRobotDataset(tmp_path / "seen"), LeRobotDataset(tmp_path / "blind")
+    assert blind.video_keys == [] and LIBERO_MAIN not in blind.features and LIBERO_WRIST not in blind.features
+    for key in ("action", "observation.state"):
+        np.testing.assert_array_equal(blind.column(key), seen.column(key))
+    assert recorded_placements(blind) == recorded_placements(seen)
+    np.testing.assert_array_equal(ReplayPolicy(tmp_path / "blind", "first").actions,
+                                  ReplayPolicy(tmp_path / "seen", "first").actions)
+    assert json.loads((tmp_path / "blind" / RECORD_FILE).read_text())["record"]["cameras"] is False
+    assert "cameras" not in json.loads((tmp_path / "seen" / RECORD_FILE).read_text())["record"]  # as saved before

@@ -25,6 +25,8 @@ def register(sub) -> None:
     p.add_argument("--no-stop-on-done", action="store_true",
                    help="always run the full --after-success-steps, even when the policy reports it is done")
     p.add_argument("--keep-failures", action="store_true", help="keep failed episodes too, with success=false")
+    p.add_argument("--no-cameras", action="store_true",
+                   help="render nothing, store states, actions and placements only (a source for blind replay)")
     p.add_argument("--placements", choices=["official", "wide"], default="official",
                    help="official: trial i starts from the task's init state i; wide: from object placements "
                         "sampled over the scene's floor area (held out from evaluation)")
@@ -91,6 +93,8 @@ def run(args) -> int:
             raise UsageError(f"--workers: expected >= 1, got {args.workers}")
         spec = build_spec(args)
         opts = {"keep_failures": args.keep_failures, "stop_on_policy_done": not args.no_stop_on_done}
+        if args.no_cameras:
+            spec, opts["cameras"] = spec.model_copy(update={"render_cameras": False}), False
         if args.after_success_steps is not None:
             opts["after_success_steps"] = args.after_success_steps
         options = RecordOptions(**opts)

@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Literal
 
-from pydantic import NonNegativeInt, model_validator
+from pydantic import NonNegativeInt, model_serializer, model_validator
 
 from wamcore.errors import WamcoreError
 from wamcore.eval.libero_env import EvalInputError, resolve_tasks
@@ -72,6 +72,18 @@ class RecordOptions(StrictModel):
     #: clean one, so the demonstrations show it correcting states it would not reach alone
     action_noise: tuple[float, ...] | None = None
     noise_seed: int = 0
+    #: False: no camera frames, only states, actions and placements (the eval spec must have
+    #: render_cameras=false): a source for blind replay, such as the fair memorisation baseline's
+    #: clean recording, without the renders that are much of a recording's time
+    cameras: bool = True
+
+    @model_serializer(mode="wrap")
+    def _drop_default_cameras(self, handler):
+        # left out when true, so recordings saved before the field existed compare equal
+        data = handler(self)
+        if isinstance(data, dict) and data.get("cameras") is True:
+            data.pop("cameras")
+        return data
 
     @model_validator(mode="after")
     def _noise(self) -> "RecordOptions":
@@ -98,9 +110,15 @@ def _saved_config(saved: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _check_spec(spec: EvalSpec) -> None:
+def _check_spec(spec: EvalSpec, options: RecordOptions) -> None:
+    if not options.cameras:
+        if spec.render_cameras:
+            raise EvalInputError("render_cameras: a recording without cameras (record options cameras=false) needs "
+                                 "an eval spec with render_cameras=false, which renders nothing")
+        return
     if not spec.render_cameras:
-        raise EvalInputError("render_cameras: recording needs camera images, the eval spec has render_cameras=false")
+        raise EvalInputError("render_cameras: recording needs camera images, the eval spec has render_cameras=false "
+                             "(or record without cameras: record options cameras=false)")
     if set(spec.cameras) != set(VIEW_KEYS):
         raise EvalInputError(f"cameras: recording needs exactly the views {sorted(VIEW_KEYS)} (LeRobot keys "
                              f"{list(VIEW_KEYS.values())}), the eval spec has {sorted(spec.cameras)}")
@@ -148,7 +166,7 @@ def record_dataset(
     from wamcore.eval.runner import RecordedEpisode, run_eval
 
     options = options or RecordOptions()
-    _check_spec(spec)
+    _check_spec(spec, options)
     resolve_tasks(spec)  # unknown suites/tasks fail before anything is written
     out = Path(out)
     meta = policy.metadata()
@@ -179,7 +197,10 @@ def record_dataset(
     size = spec.policy_image_size
     counts = {"recorded": 0, "dropped_failures": 0}
     t0 = time.time()
-    with LeRobotWriter(out, fps=options.fps, features=libero_features(size, camera_dtype=options.camera_dtype), robot_type=options.robot_type,
+    features = libero_features(size, camera_dtype=options.camera_dtype)
+    if not options.cameras:
+        features = {k: v for k, v in features.items() if k not in VIEW_KEYS.values()}
+    with LeRobotWriter(out, fps=options.fps, features=features, robot_type=options.robot_type,
                        video_codec=options.video_codec, resume=True) as writer:
         if not cfg_path.exists():
             atomic_write_text(cfg_path, json.dumps(config, indent=2, sort_keys=True) + "\n")
@@ -187,7 +208,7 @@ def record_dataset(
 
         def observe(ep: RecordedEpisode) -> None:
             if ep.success or options.keep_failures:
-                frames = {VIEW_KEYS[v]: ep.images[v] for v in VIEW_KEYS}
+                frames = {VIEW_KEYS[v]: ep.images[v] for v in VIEW_KEYS} if options.cameras else {}
                 frames["observation.state"] = ep.state
                 frames["action"] = ep.action
                 extra = {"success": bool(ep.success), "suite": ep.suite, "task_id": int(ep.task),

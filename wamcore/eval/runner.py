@@ -216,8 +216,8 @@ def run_eval(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if after_success_steps < 0:
         raise ValueError(f"after_success_steps must be >= 0, got {after_success_steps}")
-    if observer is not None and not spec.render_cameras:
-        raise EvalInputError("recording needs camera rendering, but the eval spec has render_cameras=false")
+    # an observer with render_cameras=false records states and actions only (wamcore.eval.record
+    # checks that its options ask for that)
     recording = observer is not None
     if action_noise is not None and not recording:
         raise EvalInputError("action_noise: only a recording (an observer) executes noisy actions")

@@ -19,7 +19,7 @@ Steps (each resumes: rerunning with the same ``--out`` continues where it stoppe
 
 A size with a validation / test protocol (issue 39: ``val`` sets and a declared
 ``test_checkpoint``, ``cpu_roam``) runs instead: ``record``, ``record_clean`` (the same
-placements without noise injection, for the fair replay baseline), ``check`` (also: no recorded
+placements without noise injection and without cameras, for the fair replay baseline), ``check`` (also: no recorded
 placement holds a ``held_out`` slot map, no validation layout coincides with the recording or
 the test keys), ``stage1``, ``stage2``, ``val`` (each validation set, checkpoint by checkpoint),
 ``test`` (the official init states, once, at ``test_checkpoint``, counted in
@@ -527,10 +527,12 @@ def run_recipe(out: str | Path, size: str | RecipeSize = "cpu", *, backbone: str
             make_scripted_policy(), record_spec(cfg), out / "dataset", workers=cfg.sim_workers,
             options=RecordOptions(camera_dtype=cfg.camera_dtype, action_noise=cfg.record_noise),
             progress=progress, mujoco_gl=mujoco_gl).items() if k != "eval"})
-    if "record_clean" in steps:  # the fair memorisation baseline's recording: the same placements, no noise
+    if "record_clean" in steps:  # the fair memorisation baseline's recording: the same placements, no noise;
+        # blind (actions, states, placements), as the replay that reads it is
         timed("record_clean", lambda: {k: v for k, v in record_dataset(
-            make_scripted_policy(), record_spec(cfg), out / "dataset_clean", workers=cfg.sim_workers,
-            options=RecordOptions(camera_dtype=cfg.camera_dtype), progress=progress,
+            make_scripted_policy(), record_spec(cfg).model_copy(update={"render_cameras": False}),
+            out / "dataset_clean", workers=cfg.sim_workers,
+            options=RecordOptions(camera_dtype=cfg.camera_dtype, cameras=False), progress=progress,
             mujoco_gl=mujoco_gl).items() if k != "eval"})
     if "check" in steps:
         from wamcore.eval.heldout import check_heldout
