@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     head = (["lever", "what", "split"] + [f"{s} (successes / episodes)" for s in suites]
             + ["train + record s", f"vs {spec.get('base')} (only base / only lever, p)",
                "open-loop error / mean-action's (translation, rotation, gripper)",
-               "first close: over the target / beside / never (median x-y cm)"])
+               "reached the target / first close over it / beside / never (median x-y cm)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
         cells = [t["name"], t["what"], t["split"] or "(none: official init states)"]
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         ol = t.get("open_loop_ratio")
         cells.append(f"{ol['translation']:.2f}, {ol['rotation']:.2f}, {ol['gripper']:.2f}" if ol else "")
         g = t.get("grasp")
-        cells.append(f"{g['closed_over_object']} / {g['closed_beside']} / {g['never_closed']}"
+        cells.append(f"{g['reached_object']} / {g['closed_over_object']} / {g['closed_beside']} / {g['never_closed']}"
                      + (f" ({100 * g['median_close_xy_m']:.1f})" if g["median_close_xy_m"] is not None else "")
                      if g else "")
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")

@@ -79,7 +79,9 @@ def test_the_lever_table_counts_where_the_gripper_first_closed(tmp_path):
     assert "grasp" not in rows[0]
     g = rows[1]["grasp"]
     assert (g["closed_over_object"], g["closed_beside"], g["never_closed"]) == (wins, beside, len(recs) - wins - beside)
-    assert f"| {wins} / {beside} / {len(recs) - wins - beside} (3.0) |" in (tmp_path / "out" / "levers.md").read_text()
+    assert g["reached_object"] == len(recs)  # min_xy_m 4 mm in every record
+    cell = f"| {len(recs)} / {wins} / {beside} / {len(recs) - wins - beside} (3.0) |"
+    assert cell in (tmp_path / "out" / "levers.md").read_text()
 
 
 def test_a_lever_row_from_other_placements_gets_no_paired_test(tmp_path):

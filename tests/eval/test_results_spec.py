@@ -95,10 +95,14 @@ def test_grasp_summary_reads_where_the_gripper_first_closed():
             {"suite": "a", "task": 0, "episode": 4, "success": True, "error": None}]  # an older record: not counted
     g = summarize(recs)["grasp"]
     assert (g["episodes"], g["never_closed"], g["closed_over_object"], g["closed_beside"]) == (4, 1, 1, 2)
+    assert g["reached_object"] == 4  # every one came within 1 cm at some step (min_xy_m 0.01)
     assert g["median_close_xy_m"] == pytest.approx(0.025) and g["median_close_z_m"] == pytest.approx(0.02)
     assert "1 over it" in summary_markdown(summarize(recs)) and "1 never closed" in summary_markdown(summarize(recs))
     nothing = summarize([rec(0, None)])["grasp"]
     assert nothing["never_closed"] == 1 and nothing["median_close_xy_m"] is None
+    far = rec(1, None)
+    far["approach"]["min_xy_m"] = 0.2  # a heading failure: never near the object
+    assert summarize([far])["grasp"]["reached_object"] == 0
 
 
 def test_axis_angle_and_preprocessing():

@@ -201,14 +201,17 @@ GRASP_RADIUS = 0.02
 def grasp_summary(records: list[dict]) -> dict[str, Any] | None:
     """Where the gripper first closed against the goal object (each record's ``approach``): how
     many episodes never closed, closed over the object (within ``GRASP_RADIUS`` in x-y) or beside
-    it, and the median x-y and z offsets of the first close. None when no record says."""
+    it, and the median x-y and z offsets of the first close; and how many came within
+    ``GRASP_RADIUS`` of it at any step (``reached_object``: a heading failure never does). None
+    when no record says."""
     rows = [r["approach"] for r in records if isinstance(r.get("approach"), dict)]
     if not rows:
         return None
     closed = [a["close_offset_m"] for a in rows if a.get("close_offset_m") is not None]
+    reached = sum(1 for a in rows if a.get("min_xy_m") is not None and a["min_xy_m"] < GRASP_RADIUS)
     xy = sorted(math.hypot(o[0], o[1]) for o in closed)
     z = sorted(float(o[2]) for o in closed)
-    return {"episodes": len(rows), "never_closed": len(rows) - len(closed),
+    return {"episodes": len(rows), "reached_object": reached, "never_closed": len(rows) - len(closed),
             "closed_over_object": sum(d < GRASP_RADIUS for d in xy), "closed_beside": sum(d >= GRASP_RADIUS for d in xy),
             "median_close_xy_m": round(statistics.median(xy), 4) if xy else None,
             "median_close_z_m": round(statistics.median(z), 4) if z else None, "radius_m": GRASP_RADIUS}
@@ -236,8 +239,9 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         )
     g = summary.get("grasp")
     if g:
-        lines += ["", f"First close of the gripper against the goal object ({g['episodes']} episodes): "
-                  f"{g['closed_over_object']} over it (within {100 * g['radius_m']:.0f} cm in x-y), "
+        lines += ["", f"The gripper against the goal object ({g['episodes']} episodes): within "
+                  f"{100 * g['radius_m']:.0f} cm of it in x-y at some step in {g['reached_object']}. First close: "
+                  f"{g['closed_over_object']} over it (within {100 * g['radius_m']:.0f} cm), "
                   f"{g['closed_beside']} beside it, {g['never_closed']} never closed; median offset "
                   f"x-y {_cm(g['median_close_xy_m'])}, z {_cm(g['median_close_z_m'])}"]
     return "\n".join(lines) + "\n"
