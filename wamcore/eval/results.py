@@ -194,7 +194,7 @@ def summarize(records: list[dict], spec: EvalSpec | None = None) -> dict[str, An
 
 
 #: a first close with the gripper this near the goal object in x-y (m) counts as over it: the
-#: scripted demonstrator closes within about 5 mm, the goal objects are 4-7 cm across
+#: scripted demonstrator closes within about 6 mm, the goal objects are 4-7 cm across
 GRASP_RADIUS = 0.02
 
 
