@@ -236,8 +236,7 @@ class LiberoTaskEnv:
             obs, _, _, _ = self._run(lambda: self.env.step(self.spec.settle_action), render=render and i == n - 1)
         self._lift_base, self._lift_max, self._lift_first, self._lift_step = self._heights(), {}, {}, 0
         goal = self.goal_objects()  # after _name_goal: the trial's own goal object
-        self._approach = {"object": goal[0] if goal else None, "min_xy": None, "close_step": None,
-                          "close_offset": None}
+        self._approach = _no_approach(goal[0] if goal else None)
         return obs
 
     def _name_goal(self, trial: int) -> None:
@@ -296,8 +295,7 @@ class LiberoTaskEnv:
         """The gripper (end-effector site) against the first goal object over the episode: its
         closest x-y distance (m), and the step and x-y-z offset (m) of the first close command
         (None: never closed)."""
-        state = getattr(self, "_approach", None) or {"object": None, "min_xy": None, "close_step": None,
-                                                     "close_offset": None}
+        state = getattr(self, "_approach", None) or _no_approach(None)
         off = state["close_offset"]
         return {"object": state["object"],
                 "min_xy_m": None if state["min_xy"] is None else round(state["min_xy"], 4),
@@ -329,6 +327,11 @@ class LiberoTaskEnv:
             self.env.close()
         except Exception:  # teardown of EGL contexts can fail at exit; nothing to save
             pass
+
+
+def _no_approach(obj: str | None) -> dict:
+    """An episode's approach before its first step: the goal object, nothing tracked yet."""
+    return {"object": obj, "min_xy": None, "close_step": None, "close_offset": None}
 
 
 #: an object counts as lifted once it is this far (m) above where the episode started it: clear of

@@ -209,8 +209,8 @@ def grasp_summary(records: list[dict]) -> dict[str, Any] | None:
         return None
     closed = [a["close_offset_m"] for a in rows if a.get("close_offset_m") is not None]
     reached = sum(1 for a in rows if a.get("min_xy_m") is not None and a["min_xy_m"] < GRASP_RADIUS)
-    xy = sorted(math.hypot(o[0], o[1]) for o in closed)
-    z = sorted(float(o[2]) for o in closed)
+    xy = [math.hypot(o[0], o[1]) for o in closed]
+    z = [float(o[2]) for o in closed]
     return {"episodes": len(rows), "reached_object": reached, "never_closed": len(rows) - len(closed),
             "closed_over_object": sum(d < GRASP_RADIUS for d in xy), "closed_beside": sum(d >= GRASP_RADIUS for d in xy),
             "median_close_xy_m": round(statistics.median(xy), 4) if xy else None,
