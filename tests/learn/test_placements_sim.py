@@ -112,6 +112,41 @@ def test_shuffle_derange_moves_every_object_of_the_group_off_its_own_slot(offici
     assert swapped == rngs and 0 < sum(swapped) < 12
 
 
+def test_a_roaming_target_leaves_the_slots_in_its_share_of_trials_and_never_takes_a_held_out_one(official):
+    ref = official["libero_object"][0]
+    group = ("alphabet_soup_1", "butter_1", "milk_1", "tomato_sauce_1")
+    spec = WIDE.model_copy(update={"anchored": ("basket_1", *group), "shuffle": group, "yaw_range": 0.0,
+                                   "roam": ("alphabet_soup_1",), "roam_fraction": 0.5})
+    poses = describe(_spec(10, spec), "libero_object", 0)["poses"]
+
+    def at_a_slot(p, n):
+        return any(max(abs(p[n][i] - ref[m][i]) for i in (0, 1)) <= spec.jitter + 1e-6 for m in group)
+
+    # each trial's draw decides: the shuffle's uniform first, then the roam's
+    roams = []
+    for t in range(10):
+        rng = placement_rng(spec, 0, t)
+        rng.uniform()
+        roams.append(rng.uniform() < spec.roam_fraction)
+    assert 0 < sum(roams) < 10
+    for p, r in zip(poses, roams):
+        assert all(at_a_slot(p, n) for n in group[1:])  # the distractors keep to the slots
+        if not r:
+            assert at_a_slot(p, "alphabet_soup_1")
+    assert sum(not at_a_slot(p, "alphabet_soup_1") for p, r in zip(poses, roams) if r) >= sum(roams) - 1
+    # a held-out slot is redrawn away (a wide radius: an object fills the slot itself, so only a
+    # disc wider than it catches free draws)
+    butter = np.array(ref["butter_1"][:2])
+    free = spec.model_copy(update={"roam_fraction": 1.0})
+    near = [np.linalg.norm(np.array(p["alphabet_soup_1"][:2]) - butter)
+            for p in describe(_spec(12, free), "libero_object", 0)["poses"]]
+    held = free.model_copy(update={"exclude": ({"alphabet_soup_1": "butter_1"},), "slot_radius": 0.2})
+    kept = [np.linalg.norm(np.array(p["alphabet_soup_1"][:2]) - butter)
+            for p in describe(_spec(12, held), "libero_object", 0)["poses"]]
+    assert min(near) <= 0.2 < min(kept)
+    assert np.ptp(near) > 0.1
+
+
 class PoseSpy:
     """Zero actions; keeps the object poses the worker reports at each episode's first step."""
 

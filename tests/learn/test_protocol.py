@@ -25,7 +25,8 @@ from wamcore.eval.protocol import (
     split_verdict,
 )
 from wamcore.eval.spec import EvalSpec, learn_spec
-from wamcore.learn.recipe import MEASURED, SIZES, RecipeSize, default_steps, record_spec, run_recipe, val_spec, with_draw
+from wamcore.learn.recipe import (MEASURED, SIZES, RecipeSize, default_steps, record_spec, run_config, run_recipe,
+                                  val_spec, with_draw)
 from wamcore.learn.recipe import test_spec as make_test_spec
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -71,6 +72,32 @@ def test_a_held_out_map_is_never_allowed_and_a_required_one_always_held(perm, ta
     # without maps nothing changes: only the derangement rejects (the sampler draws as before)
     assert allowed_slots(_pl(), slots)
     assert allowed_slots(_pl(shuffle_derange=True), slots) == all(slots[n] != n for n in GROUP)
+
+
+def test_roaming_objects_are_anchored_ones_and_never_roam_off_a_required_slot():
+    with pytest.raises(ValueError, match=r"placements.roam: \['bowl_1'\] are not in placements.anchored"):
+        _pl(roam=("bowl_1",))
+    with pytest.raises(ValueError, match=r"placements.roam: .* names an object twice"):
+        _pl(roam=("alphabet_soup_1", "alphabet_soup_1"))
+    with pytest.raises(ValueError, match=r"placements.require: needs roam_fraction 0"):
+        _pl(roam=("alphabet_soup_1",), require=({"alphabet_soup_1": "milk_1"},), shuffle_fraction=1.0)
+    assert _pl(roam=("alphabet_soup_1",), roam_fraction=0.0, require=({"alphabet_soup_1": "milk_1"},)).roam
+    with pytest.raises(ValueError, match=r"roam: \['bowl_1'\] are not in anchored"):
+        _roam(roam=["bowl_1"])
+    # unset, neither field is saved: specs saved before roam existed compare equal
+    assert not {"roam", "roam_fraction"} & set(_pl().model_dump(mode="json"))
+    assert _pl(roam=("alphabet_soup_1",)).model_dump(mode="json")["roam_fraction"] == 0.5
+
+
+def test_a_roaming_size_records_the_target_roaming_and_validates_it_at_its_slots():
+    size = _roam(roam=["alphabet_soup_1"], roam_fraction=0.25)
+    rec = record_spec(size)
+    assert rec.placements.roam == ("alphabet_soup_1",) and rec.placements.roam_fraction == 0.25
+    train, held = (val_spec(size, v) for v in size.val)
+    assert train.placements.roam == ("alphabet_soup_1",) and train.placements.roam_fraction == 0.25
+    # the held-out val set keeps the target at its held-out slot: the keys of the size without roam
+    assert held.placements.roam == ()
+    assert held.model_dump(mode="json") == val_spec(ROAM, ROAM.val[1]).model_dump(mode="json")
 
 
 def test_at_slots_is_within_the_radius_of_the_named_slot():
@@ -200,6 +227,79 @@ def test_split_verdict_finds_held_out_recordings_and_coinciding_val_layouts():
     assert got["val"]["val_b"]["without_required_map"] == ["val_b/0/0"]
     assert any("coincides with test key libero_object/0/0" in p for p in got["problems"])
     assert any("coincides with the recording's" in p for p in got["problems"])
+
+
+def test_split_verdict_applies_a_task_s_maps_to_that_task_alone():
+    slots = {"alphabet_soup_1": [0.0, 0.0, 0, 0], "butter_1": [0.2, 0.0, 0, 0], "milk_1": [0.0, 0.3, 0, 0]}
+    swapped = {"alphabet_soup_1": [0.21, 0.0, 0, 0], "butter_1": [0.0, 0.01, 0, 0], "milk_1": [0.0, 0.3, 0, 0]}
+    only1 = SlotMap(name="swap", slots={"alphabet_soup_1": "butter_1"}, measured_by="test", task=1)
+    rec = [{"key": f"r/{t}/0", "task": t, "placement": swapped} for t in (0, 1)]
+    got = split_verdict(rec, {0: slots, 1: slots}, {}, {}, [only1], 0.05)
+    assert got["recorded_held_out"] == [{"key": "r/1/0", "held_out": "swap"}]
+    # per-task required maps: task 0's layout needs none, task 1's needs the soup at the milk's
+    at_butter = {"key": "v/0/0", "task": 0, "placement": swapped}
+    val = {"v": {"seed": 5000, "require": {0: [], 1: [{"alphabet_soup_1": "milk_1"}]},
+                 "layouts": [at_butter, {**at_butter, "key": "v/1/0", "task": 1}]}}
+    got = split_verdict([], {0: slots, 1: slots}, {}, val, [], 0.05)
+    assert got["val"]["v"]["without_required_map"] == ["v/1/0"]
+
+
+def test_per_task_placements_replace_the_shared_fields_for_their_task_alone():
+    spec = _pl(per_task={3: {"anchored": ("basket_1", "ketchup_1", "milk_1"), "shuffle": ("ketchup_1", "milk_1"),
+                             "exclude": ({"ketchup_1": "milk_1"},)}})
+    three = spec.for_task(3)
+    assert three.shuffle == ("ketchup_1", "milk_1") and three.exclude == ({"ketchup_1": "milk_1"},)
+    assert three.jitter == spec.jitter and not three.per_task
+    assert spec.for_task(0).shuffle == GROUP and spec.for_task(0).exclude == ()
+    assert PlacementSpec.model_validate_json(spec.model_dump_json()) == spec  # JSON keys are strings
+    assert spec.model_dump(mode="json")["per_task"]["3"] == {"anchored": ["basket_1", "ketchup_1", "milk_1"],
+                                                             "shuffle": ["ketchup_1", "milk_1"],
+                                                             "exclude": [{"ketchup_1": "milk_1"}]}
+    with pytest.raises(ValueError, match=r"placements.per_task\[2\]: placements.shuffle: \['bowl_1'\] are not in"):
+        _pl(per_task={2: {"shuffle": ("bowl_1",)}})
+    with pytest.raises(ValueError, match=r"placements.per_task\[2\]: .*needs roam_fraction 0"):
+        _pl(per_task={2: {"roam": ("alphabet_soup_1",), "require": ({"alphabet_soup_1": "milk_1"},)}},
+            shuffle_fraction=1.0)
+
+
+def test_the_ten_task_size_gives_each_task_its_own_objects_and_maps(tmp_path):
+    size = SIZES["cpu_objects10"]
+    run = run_config(tmp_path, size)  # its policy fields build (guidance needs instruction dropout)
+    assert run.policy.loss.instruction_dropout == 0.1 and run.policy.expert.visual_standardize
+    rec, (train, held) = record_spec(size).placements, (val_spec(size, v).placements for v in size.val)
+    for t in size.tasks:
+        lay, maps = size.layout(t), size.maps(t)
+        assert [m.measured_by for m in maps] == ["test", "val"] and {m.task for m in maps} == {t}
+        r = rec.for_task(t)
+        assert r.shuffle == lay.shuffle and set(r.anchored) == {"basket_1", *lay.shuffle}
+        assert list(r.exclude) == [m.slots for m in maps] and r.require == ()
+        assert train.for_task(t).exclude == r.exclude and train.for_task(t).seed == 5100
+        h = held.for_task(t)
+        assert list(h.require) == [maps[1].slots] and list(h.exclude) == [maps[0].slots] and h.roam == ()
+    assert val_spec(size, size.val[1]).goals is None and val_spec(size, size.val[0]).goals == size.goals
+    assert make_test_spec(size).placements is None and make_test_spec(size).goals is None
+    assert [s.tasks for s in make_test_spec(size).suites] == [tuple(range(10))] * 2
+
+
+def test_a_ten_task_size_that_breaks_its_layouts_names_the_task_and_field():
+    size = SIZES["cpu_objects10"].model_dump(mode="json")
+
+    def bad(**kw):
+        return RecipeSize.model_validate({**size, **kw})
+
+    with pytest.raises(ValueError, match=r"task_layouts: tasks \[12\] are not in tasks"):
+        bad(task_layouts={**size["task_layouts"], "12": size["task_layouts"]["0"]})
+    maps = size["held_out"]
+    with pytest.raises(ValueError, match=r"held_out\[0\].task: 11 is not in tasks"):
+        bad(held_out=[{**maps[0], "task": 11}, *maps[1:]])
+    # task 3's scene has no butter: a map naming it is an error naming the map and the task
+    with pytest.raises(ValueError, match=r"held_out\[6\].slots \(task 3\).*'butter_1'.*not in placements.shuffle"):
+        bad(held_out=[*maps[:6], {**maps[6], "slots": {"bbq_sauce_1": "butter_1"}}, *maps[7:]])
+    without_val = [m for m in maps if not (m["task"] == 5 and m["measured_by"] == "val")]
+    with pytest.raises(ValueError, match=r"val\[1\].layouts: 'held_out' needs .* for task 5"):
+        bad(held_out=without_val)
+    with pytest.raises(ValueError, match=r"task_layouts\[2\].roam: \['bowl_1'\] are not in anchored"):
+        bad(task_layouts={**size["task_layouts"], "2": {**size["task_layouts"]["2"], "roam": ["bowl_1"]}})
 
 
 # --------------------------------------------------------------------------- the test ledger

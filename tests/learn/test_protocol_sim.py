@@ -95,3 +95,60 @@ def test_the_check_finds_a_recorded_held_out_layout_and_clears_fresh_val_layouts
     v = got["val"]["val_heldout"]  # fresh layouts, the soup at the salad dressing's slot: nothing to report
     assert v["layouts"] == 2 and v["coincide_with_test"] == [] and v["coincide_with_recording"] == []
     assert v["without_required_map"] == [] and v["min_distance_to_recording_m"] > 0.05
+
+
+# --------------------------------------------------------------------------- ten scenes
+
+
+def _state0(pairs):
+    """Official state 0's object poses of each (suite, task), in one spawned process."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from wamcore.eval.heldout import describe_task
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        jobs = {p: pool.submit(describe_task, official_spec(*p).model_copy(update={"trials_per_task": 1})
+                               .model_dump_json(), *p) for p in pairs}
+        return {p: j.result()["poses"][0] for p, j in jobs.items()}
+
+
+def test_the_ten_scenes_table_is_the_benchmarks_own():
+    from libero.libero import benchmark
+
+    from wamcore.eval.libero_env import scene_goal
+    from wamcore.learn.recipe import OBJECT_SCENES
+
+    suite = benchmark.get_benchmark_dict()["libero_object"]()
+    assert sorted(OBJECT_SCENES) == list(range(suite.n_tasks))
+    state0 = _state0([(s, t) for t in OBJECT_SCENES for s in ("libero_object", "libero_object_swap")])
+    for t, scene in OBJECT_SCENES.items():
+        goal, movable = scene_goal(suite.get_task(t))
+        assert goal[0][1] == scene.target and goal[0][2].startswith("basket_1"), (t, goal)
+        assert tuple(sorted(set(movable) - {"basket_1"})) == scene.graspable, t
+        assert scene.val_slot in scene.graspable and scene.val_slot not in (scene.target, scene.swap_slot)
+        own, swap = state0[("libero_object", t)], state0[("libero_object_swap", t)]
+        # swap puts the target at swap_slot's official spot, and that object at the target's
+        assert math.dist(swap[scene.target][:2], own[scene.swap_slot][:2]) < 0.02, t
+        assert math.dist(swap[scene.swap_slot][:2], own[scene.target][:2]) < 0.02, t
+
+
+def test_each_task_of_the_ten_task_size_draws_its_own_objects_and_holds_out_its_own_maps():
+    size = SIZES["cpu_objects10"]
+    for t in (3, 8):
+        scene = size.layout(t)
+        own = describe(official_spec("libero_object", t), "libero_object", t)["poses"][0]
+        rec = describe(_small(record_spec(size), 6), "libero_object", t)["poses"]
+        held = describe(_small(val_spec(size, size.val[1]), 3), "libero_object", t)["poses"]
+        maps = size.maps(t)
+        assert {m.task for m in maps} == {t}
+        for p in rec:
+            slots = [_nearest(p[n], own, scene.shuffle) for n in scene.shuffle]
+            assert sorted(slots) == sorted(scene.shuffle)  # a permutation of this scene's slots
+            assert not any(at_slots(p, m.slots, own, size.slot_radius) for m in maps), (t, p)
+        val_map = next(m.slots for m in maps if m.measured_by == "val")
+        assert all(at_slots(p, val_map, own, size.slot_radius) for p in held)
+
+
+def _nearest(pose, slots, group):
+    return min(group, key=lambda n: math.dist(pose[:2], slots[n][:2]))

@@ -14,7 +14,8 @@ def register(sub) -> None:
     r.add_argument("--size", default="cpu",
                    help="cpu (the recipe), cpu_official_style (the target at its official slot), cpu_roam (issue "
                         "39's val/test protocol, the target roaming over held-out slots; draw 0 measured on val: "
-                        "results/learn/roam/draw0), ci "
+                        "results/learn/roam/draw0), cpu_objects10 (issue 40: the ten libero_object tasks under "
+                        "that protocol, each scene's own held-out slots; not run yet), ci "
                         "(every step, tiny) or a JSON/YAML file of RecipeSize fields")
     r.add_argument("--steps", nargs="+", help="some of: record record_clean check stage1 stage2 eval val test own "
                                               "baseline plot (default: all but own; with a protocol: record "

@@ -14,6 +14,9 @@ of their official state-0 position (the basket, say), the others roam. Objects n
 ``shuffle_fraction`` of them, drawn per trial), each takes the state-0 position of another object
 of the group under a uniform random permutation, so the target is seen at every slot of the scene
 (``shuffle_derange``: a uniform derangement, every object of the group off its own slot).
+Objects named in ``roam`` (also anchored) leave their slot in a share ``roam_fraction`` of the
+trials for a uniform position over the whole area, so the target is also seen between and around
+the slots; a roaming object that lands at a held-out (``exclude``) slot is drawn again.
 
 A placement is described by each movable object's world x, y, z and yaw (radians): pre-settle,
 as set in the state. :func:`coincidences` compares those with the official init states of the
@@ -28,7 +31,8 @@ import math
 from typing import Any, Sequence
 
 import numpy as np
-from pydantic import Field, NonNegativeFloat, PositiveFloat, PositiveInt, model_serializer, model_validator
+from pydantic import (Field, NonNegativeFloat, PositiveFloat, PositiveInt, ValidationError, model_serializer,
+                      model_validator)
 
 from wamcore.specs import StrictModel
 
@@ -48,6 +52,22 @@ def coincide(d: float, tol: float = COINCIDE_TOL) -> bool:
     after rounding both to the micrometre."""
     digits = 6  # log10(1 / COINCIDE_RESOLUTION)
     return round(d, digits) <= round(tol, digits)
+
+
+class TaskPlacement(StrictModel):
+    """One task's own object names (each libero_object scene has its own objects): a field set
+    here replaces the spec's field of the same name for that task's trials."""
+
+    anchored: tuple[str, ...] | None = None
+    shuffle: tuple[str, ...] | None = None
+    roam: tuple[str, ...] | None = None
+    exclude: tuple[dict[str, str], ...] | None = None
+    require: tuple[dict[str, str], ...] | None = None
+
+    @model_serializer(mode="wrap")
+    def _drop_unset(self, handler):
+        data = handler(self)
+        return {k: v for k, v in data.items() if v is not None} if isinstance(data, dict) else data
 
 
 class PlacementSpec(StrictModel):
@@ -71,6 +91,10 @@ class PlacementSpec(StrictModel):
     #: a trial that shuffles moves every object of the group off its own slot (a derangement;
     #: with two objects, the swap), so ``shuffle_fraction`` is the share of trials in a changed layout
     shuffle_derange: bool = False
+    #: anchored objects that, in a share ``roam_fraction`` of the trials (each trial draws it),
+    #: take a uniform position over the whole area instead of their (shuffled) slot
+    roam: tuple[str, ...] = ()
+    roam_fraction: float = Field(default=0.5, ge=0.0, le=1.0)
     #: 0: every trial starts the arm where official state 0 has it. Else the arm starts at the
     #: robot's nominal joint pose plus Gaussian noise of this standard deviation (radians) per
     #: joint, drawn per trial: robosuite's own initialisation noise is 0.02, and libero_object's
@@ -86,6 +110,21 @@ class PlacementSpec(StrictModel):
     #: an object within this x-y distance (metres) of a slot's official spot is at that slot
     #: (the check of a recording against ``exclude``); at least jitter * sqrt(2)
     slot_radius: PositiveFloat = 0.05
+    #: task -> its own objects and maps (a multi-task size: a scene's slots are its objects');
+    #: a task not named here uses the fields above
+    per_task: dict[int, TaskPlacement] = Field(default_factory=dict)
+
+    def for_task(self, task: int) -> "PlacementSpec":
+        """The spec that draws ``task``'s trials: its ``per_task`` fields in place of the shared ones."""
+        own = self.per_task.get(int(task))
+        if own is None:
+            return self.model_copy(update={"per_task": {}}) if self.per_task else self
+        fields = self.model_dump(mode="json", exclude={"per_task"}) | own.model_dump(mode="json", exclude_none=True)
+        try:
+            return PlacementSpec.model_validate(fields)
+        except ValidationError as e:
+            why = "; ".join(err["msg"].removeprefix("Value error, ") for err in e.errors())
+            raise ValueError(f"placements.per_task[{task}]: {why}") from e
 
     @model_serializer(mode="wrap")
     def _drop_unset_slot_maps(self, handler):
@@ -95,6 +134,11 @@ class PlacementSpec(StrictModel):
             for k in ("exclude", "require"):
                 if not data.get(k):
                     data.pop(k, None)
+            if not data.get("roam"):
+                data.pop("roam", None)
+                data.pop("roam_fraction", None)
+            if not data.get("per_task"):
+                data.pop("per_task", None)
             if "exclude" not in data and "require" not in data and data.get("slot_radius") == 0.05:
                 data.pop("slot_radius", None)
         return data
@@ -106,6 +150,9 @@ class PlacementSpec(StrictModel):
                 check_slot_map(m, self.shuffle, f"placements.{field}[{i}]")
         if not (self.exclude or self.require):
             return self
+        if self.require and self.roam and self.roam_fraction > 0.0:
+            raise ValueError(f"placements.require: needs roam_fraction 0 (got {self.roam_fraction} with roam "
+                             f"{list(self.roam)}); a roaming object leaves the slot a required map names")
         if self.require and self.shuffle_fraction < 1.0:
             raise ValueError(f"placements.require: needs shuffle_fraction 1 (got {self.shuffle_fraction}); a trial that "
                              "keeps every slot contains none of the required maps")
@@ -124,11 +171,23 @@ class PlacementSpec(StrictModel):
         return self
 
     @model_validator(mode="after")
+    def _per_task_is_drawable(self) -> "PlacementSpec":
+        for task in self.per_task:
+            self.for_task(task)
+        return self
+
+    @model_validator(mode="after")
     def _shuffle_is_anchored(self) -> "PlacementSpec":
         loose = sorted(set(self.shuffle) - set(self.anchored))
         if loose:
             raise ValueError(f"placements.shuffle: {loose} are not in placements.anchored; only anchored objects "
                              "have an official slot to trade")
+        loose = sorted(set(self.roam) - set(self.anchored))
+        if loose:
+            raise ValueError(f"placements.roam: {loose} are not in placements.anchored; name the anchored objects "
+                             "that sometimes leave their slot (the others roam in every trial)")
+        if len(set(self.roam)) != len(self.roam):
+            raise ValueError(f"placements.roam: {list(self.roam)} names an object twice")
         if len(set(self.shuffle)) != len(self.shuffle):
             raise ValueError(f"placements.shuffle: {list(self.shuffle)} names an object twice")
         if self.shuffle_derange and len(self.shuffle) < 2:
@@ -282,6 +341,7 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
     """``trials`` flattened init states (time, qpos, qvel) of wide placements for ``task``.
 
     Uses ``env``'s simulator to check contacts and leaves it in official state 0."""
+    spec = spec.for_task(task)
     dom = _domain(env)
     sim = dom.sim
     objects = movable_objects(env)
@@ -304,6 +364,8 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
     for trial in range(trials):
         rng = placement_rng(spec, task, trial)
         shuffles = bool(spec.shuffle) and rng.uniform() < spec.shuffle_fraction
+        # drawn only when roam is set, so every size without it draws exactly as before
+        roaming = set(spec.roam) if spec.roam and rng.uniform() < spec.roam_fraction else set()
         for _ in range(spec.max_tries):
             slot = {n: n for n in objects}  # whose official state-0 position each object takes
             if shuffles:  # a fresh permutation per try: some cannot fit (a wide object in a tight slot)
@@ -320,7 +382,7 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
             ok = True
             for n in order:
                 a = objects[n]
-                if n in spec.anchored:
+                if n in spec.anchored and n not in roaming:
                     home = objects[slot[n]]
                     xy = base[1 + home:1 + home + 2] + rng.uniform(-spec.jitter, spec.jitter, size=2)
                 else:
@@ -343,11 +405,15 @@ def sample_init_states(env: Any, spec: PlacementSpec, task: int, trials: int,
             sim.forward()
             if _object_contact(env, objects):
                 continue
-            for i, m in enumerate(spec.exclude):  # the last guard: a held-out layout is never handed to a recording
-                if at_slots({n: q[objects[n]:objects[n] + 2] for n in objects}, m,
-                            {n: base[1 + objects[n]:1 + objects[n] + 2] for n in objects}, spec.slot_radius):
-                    raise ValueError(f"placements.exclude[{i}]: task {task} trial {trial} would place {m} "
-                                     f"(within slot_radius {spec.slot_radius} m); refusing to record a held-out layout")
+            held = [(i, m) for i, m in enumerate(spec.exclude)
+                    if at_slots({n: q[objects[n]:objects[n] + 2] for n in objects}, m,
+                                {n: base[1 + objects[n]:1 + objects[n] + 2] for n in objects}, spec.slot_radius)]
+            if any(roaming & set(m) for _, m in held):
+                continue  # a roaming object landed at a held-out slot: draw again
+            if held:  # the last guard: a held-out layout is never handed to a recording
+                i, m = held[0]
+                raise ValueError(f"placements.exclude[{i}]: task {task} trial {trial} would place {m} "
+                                 f"(within slot_radius {spec.slot_radius} m); refusing to record a held-out layout")
             out.append(state)
             break
         else:

@@ -24,7 +24,7 @@ import subprocess
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
-from pydantic import Field, PositiveInt
+from pydantic import Field, NonNegativeInt, PositiveInt, model_serializer
 
 from wamcore.errors import WamcoreError
 from wamcore.io import atomic_write_json
@@ -49,6 +49,18 @@ class SlotMap(StrictModel):
     slots: dict[str, str] = Field(min_length=1)
     #: the split that measures this layout: ``test`` (an official suite has it) or ``val``
     measured_by: Literal["test", "val"]
+    #: the task whose scene the names are of (None: every task of the size)
+    task: NonNegativeInt | None = None
+
+    @model_serializer(mode="wrap")
+    def _drop_unset_task(self, handler):
+        data = handler(self)  # left out when unset: sizes saved before the field compare equal
+        if isinstance(data, dict) and data.get("task") is None:
+            data.pop("task", None)
+        return data
+
+    def applies_to(self, task: int) -> bool:
+        return self.task is None or self.task == int(task)
 
 
 class ValSplit(StrictModel):
@@ -65,9 +77,9 @@ class ValSplit(StrictModel):
 def check_protocol_fields(held_out: Sequence[SlotMap], val: Sequence[ValSplit], recording_seed: int) -> None:
     """What needs no simulator: unique names, seeds disjoint from the recording's and from each
     other, a ``held_out`` val set with a val map to hold. Raises ValueError naming the field."""
-    names = [m.name for m in held_out]
+    names = [(m.name, m.task) for m in held_out]
     if len(set(names)) != len(names):
-        raise ValueError(f"held_out: names {names} repeat")
+        raise ValueError(f"held_out: names {[m.name for m in held_out]} repeat (a name is unique per task)")
     splits = [v.name for v in val]
     if len(set(splits)) != len(splits):
         raise ValueError(f"val: names {splits} repeat")
@@ -105,7 +117,8 @@ def check_splits(dataset_root, held_out: Sequence[SlotMap], val_specs: dict[str,
     for name, spec in val_specs.items():
         rows = [{"key": f"{name}/{t}/{i}", "task": t, "placement": p} for t in tasks
                 for i, p in enumerate(describe(spec, spec.suites[0].name, t, mujoco_gl)["poses"])]
-        val[name] = {"seed": spec.placements.seed, "layouts": rows, "require": list(spec.placements.require)}
+        val[name] = {"seed": spec.placements.seed, "layouts": rows,
+                     "require": {t: list(spec.placements.for_task(t).require) for t in tasks}}
     return {"dataset": str(dataset_root), **split_verdict(rec, slot_xy, tests, val, held_out, radius)}
 
 
@@ -122,18 +135,20 @@ def split_verdict(rec: Sequence[dict[str, Any]], slot_xy: dict[int, dict[str, Se
 
     problems: list[str] = []
     recorded_held_out = [{"key": r["key"], "held_out": m.name} for r in rec for m in held_out
-                         if at_slots(r["placement"], m.slots, slot_xy[r["task"]], radius)]
+                         if m.applies_to(r["task"]) and at_slots(r["placement"], m.slots, slot_xy[r["task"]], radius)]
     for row in recorded_held_out[:5]:
         problems.append(f"held_out {row['held_out']!r}: recorded in {row['key']}")
     tasks = sorted(slot_xy)
     by_task = {t: [r["placement"] for r in rec if r["task"] == t] for t in tasks}
     splits = {}
     for name, v in val.items():
-        layouts, required = v["layouts"], v["require"]
+        layouts = v["layouts"]
+        # the maps a layout must hold: one list for every task, or task -> its own list
+        required = v["require"] if isinstance(v["require"], dict) else {x["task"]: v["require"] for x in layouts}
         vs_test = coincidences(layouts, tests)
         vs_rec = coincidences(layouts, {("recording", t): by_task[t] for t in tasks})
-        missing = [x["key"] for x in layouts
-                   if required and not any(at_slots(x["placement"], m, slot_xy[x["task"]], radius) for m in required)]
+        missing = [x["key"] for x in layouts if required.get(x["task"]) and not any(
+                   at_slots(x["placement"], m, slot_xy[x["task"]], radius) for m in required[x["task"]])]
         nearest = min((distance(x["placement"], p) for x in layouts for p in by_task.get(x["task"], [])), default=None)
         splits[name] = {"layouts": len(layouts), "seed": v["seed"], "coincide_with_test": vs_test,
                         "coincide_with_recording": vs_rec, "without_required_map": missing,
@@ -143,7 +158,8 @@ def split_verdict(rec: Sequence[dict[str, Any]], slot_xy: dict[int, dict[str, Se
         for hit in vs_rec[:3]:
             problems.append(f"val {name!r}: {hit['key']} coincides with the recording's {hit['eval_key']}")
         if missing:
-            problems.append(f"val {name!r}: {missing[:3]} hold none of placements.require {required}")
+            first = next(x["task"] for x in layouts if x["key"] == missing[0])
+            problems.append(f"val {name!r}: {missing[:3]} hold none of placements.require {required[first]}")
     return {"episodes": len(rec), "slot_radius_m": radius, "recorded_held_out": recorded_held_out, "val": splits,
             "problems": problems, "ok": not problems}
 

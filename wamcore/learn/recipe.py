@@ -35,7 +35,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from pydantic import Field, NonNegativeInt, PositiveInt, model_validator
 
@@ -57,6 +57,15 @@ def default_steps(size: "RecipeSize") -> tuple[str, ...]:
     if not size.has_protocol:
         return DEFAULT_STEPS
     return tuple(s for s in PROTOCOL_STEPS if s != "record_clean" or size.record_noise is not None)
+
+
+class TaskLayout(StrictModel):
+    """One task's own objects in a multi-task size (each libero_object scene has its own): the
+    size's ``anchored``, ``shuffle`` and ``roam`` for that task's demonstrations and val sets."""
+
+    anchored: tuple[str, ...]
+    shuffle: tuple[str, ...] = ()
+    roam: tuple[str, ...] = ()
 
 
 class RecipeSize(StrictModel):
@@ -81,6 +90,10 @@ class RecipeSize(StrictModel):
     #: every shuffled demonstration moves each object of ``shuffle`` off its own slot (with two
     #: objects: they trade), so ``shuffle_fraction`` is the share in the changed layout
     shuffle_derange: bool = False
+    #: anchored objects that leave their slot in a share ``roam_fraction`` of the demonstrations
+    #: for a uniform position over the floor area (never within ``slot_radius`` of a held-out slot)
+    roam: tuple[str, ...] = ()
+    roam_fraction: float = Field(default=0.5, ge=0.0, le=1.0)
     #: the arm's start: 0 keeps official state 0's pose in every demonstration; else nominal
     #: joints plus Gaussian noise of this spread (radians; robosuite's own is 0.02)
     robot_joint_noise: float = Field(default=0.0, ge=0.0, le=0.2)
@@ -136,6 +149,9 @@ class RecipeSize(StrictModel):
     #: slot maps no demonstration holds (the sampler redraws them, the check step proves it),
     #: each naming the split that measures it
     held_out: tuple[SlotMap, ...] = ()
+    #: task -> its own objects (a ten-task size); a task not named uses ``anchored``, ``shuffle``
+    #: and ``roam``. Its held-out maps are the ``held_out`` entries with that ``task``
+    task_layouts: dict[int, TaskLayout] = Field(default_factory=dict)
     #: an object within this distance (x-y, metres) of a slot's official spot is at that slot
     slot_radius: float = Field(default=0.05, gt=0.0)
     #: validation sets: fresh placements under seeds of their own, where every choice is made
@@ -158,17 +174,50 @@ class RecipeSize(StrictModel):
     def recording_seed(self) -> int:
         return self.placement_seed + self.draw
 
+    def layout(self, task: int) -> TaskLayout:
+        """The objects of ``task``'s demonstrations: its ``task_layouts`` entry or the shared fields."""
+        return self.task_layouts.get(int(task)) or TaskLayout(anchored=self.anchored, shuffle=self.shuffle,
+                                                              roam=self.roam)
+
+    def maps(self, task: int) -> list[SlotMap]:
+        """The held-out maps of ``task`` (those naming it, and those for every task)."""
+        return [m for m in self.held_out if m.applies_to(task)]
+
+    @property
+    def per_task(self) -> bool:
+        """Whether tasks differ in their objects or maps (the placements then carry ``per_task``)."""
+        return bool(self.task_layouts) or any(m.task is not None for m in self.held_out)
+
     @model_validator(mode="after")
     def _protocol(self) -> "RecipeSize":
         from wamcore.eval.placements import check_slot_map, contains_slots
 
         check_protocol_fields(self.held_out, self.val, self.recording_seed)
-        identity = {n: n for n in self.shuffle}
+        unknown = sorted(set(self.task_layouts) - set(self.tasks))
+        if unknown:
+            raise ValueError(f"task_layouts: tasks {unknown} are not in tasks {list(self.tasks)}")
         for i, m in enumerate(self.held_out):
-            check_slot_map(m.slots, self.shuffle, f"held_out[{i}].slots")
-            if self.shuffle_fraction < 1.0 and contains_slots(identity, m.slots):
-                raise ValueError(f"held_out[{i}].slots: {m.slots} is the official layout's; every demonstration that "
-                                 f"keeps its slots (shuffle_fraction {self.shuffle_fraction}) would record it")
+            if m.task is not None and m.task not in self.tasks:
+                raise ValueError(f"held_out[{i}].task: {m.task} is not in tasks {list(self.tasks)}")
+        for t in self.tasks:
+            lay, where = self.layout(t), (f"task_layouts[{t}]." if t in self.task_layouts else "")
+            loose = sorted(set(lay.roam) - set(lay.anchored))
+            if loose:
+                raise ValueError(f"{where}roam: {loose} are not in anchored {list(lay.anchored)}; only an anchored "
+                                 "object has a slot to leave (the others roam in every demonstration)")
+            identity = {n: n for n in lay.shuffle}
+            for i, m in enumerate(self.held_out):
+                if not m.applies_to(t):
+                    continue
+                field = f"held_out[{i}].slots" + (f" (task {t})" if self.per_task else "")
+                check_slot_map(m.slots, lay.shuffle, field)
+                if self.shuffle_fraction < 1.0 and contains_slots(identity, m.slots):
+                    raise ValueError(f"{field}: {m.slots} is the official layout's; every demonstration that "
+                                     f"keeps its slots (shuffle_fraction {self.shuffle_fraction}) would record it")
+            for i, v in enumerate(self.val):
+                if v.layouts == "held_out" and not any(m.measured_by == "val" for m in self.maps(t)):
+                    raise ValueError(f"val[{i}].layouts: 'held_out' needs a held_out map with measured_by 'val' for "
+                                     f"task {t}")
         if (self.val or self.held_out) and self.test_checkpoint is None:
             raise ValueError("test_checkpoint: a size with val sets or held_out maps declares the checkpoint its test "
                              "step evaluates, before training")
@@ -193,6 +242,55 @@ _CPU_POLICY = {"expert_views": ["wrist"], "loss": {"lambda_distill": 0.003},
 
 #: the graspable objects of libero_object task 0's scene (the basket is the container)
 GRASPABLE = ("alphabet_soup_1", "butter_1", "cream_cheese_1", "milk_1", "salad_dressing_1", "tomato_sauce_1")
+
+
+class ObjectScene(NamedTuple):
+    """One libero_object scene (official state 0): its target, the distractor whose slot
+    libero_object_swap puts the target at, the val set's held-out slot, and its graspable objects."""
+
+    target: str
+    swap_slot: str
+    val_slot: str
+    graspable: tuple[str, ...]
+
+
+#: libero_object's ten scenes. swap_slot is measured (docs/protocol.md, "Toward ten tasks"); the
+#: val slot is the other distractor whose official spot is nearest the centre of the scene's
+#: graspable objects (in task 0 the salad dressing, cpu_roam's val_heldout); each scene's basket is
+#: the container. tests/learn/test_protocol_sim.py checks the table against the simulator
+OBJECT_SCENES = {
+    0: ObjectScene('alphabet_soup_1', 'butter_1', 'salad_dressing_1',
+                    ('alphabet_soup_1', 'butter_1', 'cream_cheese_1', 'milk_1', 'salad_dressing_1', 'tomato_sauce_1')),
+    1: ObjectScene('cream_cheese_1', 'alphabet_soup_1', 'tomato_sauce_1',
+                    ('alphabet_soup_1', 'butter_1', 'cream_cheese_1', 'milk_1', 'orange_juice_1', 'tomato_sauce_1')),
+    2: ObjectScene('salad_dressing_1', 'tomato_sauce_1', 'cream_cheese_1',
+                    ('alphabet_soup_1', 'cream_cheese_1', 'ketchup_1', 'milk_1', 'salad_dressing_1', 'tomato_sauce_1')),
+    3: ObjectScene('bbq_sauce_1', 'chocolate_pudding_1', 'cream_cheese_1',
+                    ('alphabet_soup_1', 'bbq_sauce_1', 'chocolate_pudding_1', 'cream_cheese_1', 'ketchup_1', 'salad_dressing_1')),
+    4: ObjectScene('ketchup_1', 'cream_cheese_1', 'bbq_sauce_1',
+                    ('alphabet_soup_1', 'bbq_sauce_1', 'cream_cheese_1', 'ketchup_1', 'milk_1', 'salad_dressing_1')),
+    5: ObjectScene('tomato_sauce_1', 'milk_1', 'bbq_sauce_1',
+                    ('bbq_sauce_1', 'butter_1', 'chocolate_pudding_1', 'milk_1', 'orange_juice_1', 'tomato_sauce_1')),
+    6: ObjectScene('butter_1', 'tomato_sauce_1', 'chocolate_pudding_1',
+                    ('bbq_sauce_1', 'butter_1', 'chocolate_pudding_1', 'ketchup_1', 'orange_juice_1', 'tomato_sauce_1')),
+    7: ObjectScene('milk_1', 'cream_cheese_1', 'butter_1',
+                    ('butter_1', 'chocolate_pudding_1', 'cream_cheese_1', 'milk_1', 'orange_juice_1', 'tomato_sauce_1')),
+    8: ObjectScene('chocolate_pudding_1', 'ketchup_1', 'orange_juice_1',
+                    ('alphabet_soup_1', 'bbq_sauce_1', 'chocolate_pudding_1', 'ketchup_1', 'orange_juice_1', 'salad_dressing_1')),
+    9: ObjectScene('orange_juice_1', 'chocolate_pudding_1', 'bbq_sauce_1',
+                    ('bbq_sauce_1', 'butter_1', 'chocolate_pudding_1', 'ketchup_1', 'orange_juice_1', 'salad_dressing_1')),
+}
+
+
+def objects10_layouts() -> tuple[dict[int, TaskLayout], tuple[SlotMap, ...]]:
+    """The ten-task size's per-task objects (every object anchored, the graspable ones trading
+    slots) and its held-out maps (per task: the target at swap's slot, test; at the val slot, val)."""
+    layouts = {t: TaskLayout(anchored=("basket_1", *s.graspable), shuffle=s.graspable)
+               for t, s in OBJECT_SCENES.items()}
+    maps = tuple(m for t, s in OBJECT_SCENES.items() for m in (
+        SlotMap(name="swap", slots={s.target: s.swap_slot}, measured_by="test", task=t),
+        SlotMap(name="target_at_val_slot", slots={s.target: s.val_slot}, measured_by="val", task=t)))
+    return layouts, maps
 
 SIZES = {
     # issue 39's protocol (results/learn/roam/draw0: draw 0 on val, 1/20 and 0/20; no test yet):
@@ -229,6 +327,30 @@ SIZES = {
     "cpu_official_style": RecipeSize(anchored=OFFICIAL_STYLE, yaw_range=0.0, jitter=0.03, checkpoint_every=500,
                                      stage2_schedule="constant", eval_checkpoints=(1500,), ema_decay=0.999,
                                      policy=_CPU_POLICY),
+    # issue 40's ten-task size (not run yet): cpu_roam's protocol in each of libero_object's ten
+    # scenes, with each scene's own objects and held-out maps (OBJECT_SCENES), goal-object
+    # demonstrations, and the levers the
+    # val lever table carries (visual standardisation, 6,000 steps, no chunk blending). 400
+    # demonstrations: about 2 h 50 min of recording at draw 0's 25 s each, over several sittings
+    "cpu_objects10": RecipeSize(tasks=tuple(range(10)), demos_per_task=40, placement_seed=4000,
+                                anchored=("basket_1",), yaw_range=0.0, jitter=0.03,
+                                task_layouts=objects10_layouts()[0], held_out=objects10_layouts()[1],
+                                shuffle_fraction=0.75, robot_joint_noise=0.02,
+                                record_noise=(0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.0), record_actions_per_chunk=1,
+                                stage2_steps=6000, checkpoint_every=500, stage2_schedule="constant",
+                                ema_decay=0.999, stage2_start_frames=24, stage2_start_weight=4,
+                                # instruction dropout 0.1 so language guidance (expert.guidance_scale)
+                                # can be measured at load time
+                                policy={**_CPU_POLICY, "loss": {"lambda_distill": 0.003, "instruction_dropout": 0.1},
+                                        "expert": {"sample_temperature": 0.0, "chunk_ensemble": 0.0,
+                                                   "visual_standardize": True}},
+                                baseline_replays=("nearest",),
+                                # a quarter of the demonstrations name another object of the scene
+                                # (libero_object_task's pairs never): the instruction decides
+                                goals=GoalSpec(fraction=0.25),
+                                val=(ValSplit(name="val_train", seed=5100, trials=10, layouts="train"),
+                                     ValSplit(name="val_heldout", seed=5101, trials=10, layouts="held_out")),
+                                test_checkpoint=6000),
     # every step at the smallest size (tests, a smoke run)
     "ci": RecipeSize(demos_per_task=2, stage1_steps=4, stage1_batch=4, stage2_steps=4, stage2_batch=2,
                      val_episodes=0, checkpoint_every=2, warmup_steps=0, num_workers=0),
@@ -237,7 +359,7 @@ SIZES = {
 #: the committed result each named size was measured in (results/learn/...), None where no run
 #: of it is committed yet (tests check both: a measured size gives its result's run config)
 MEASURED = {"cpu": "swap_layouts/record_noise", "cpu_official_style": "final_official_style/constant_lr",
-            "cpu_roam": "roam/draw0", "ci": None}
+            "cpu_roam": "roam/draw0", "cpu_objects10": None, "ci": None}
 #: the size the results index compares every run with
 DEFAULT_SIZE = "cpu"
 
@@ -256,9 +378,19 @@ def record_spec(size: RecipeSize):
                                              yaw_range=size.yaw_range, jitter=size.jitter,
                                              shuffle=size.shuffle, shuffle_fraction=size.shuffle_fraction,
                                              shuffle_derange=size.shuffle_derange,
+                                             roam=size.roam, roam_fraction=size.roam_fraction,
                                              robot_joint_noise=size.robot_joint_noise,
-                                             exclude=tuple(m.slots for m in size.held_out),
+                                             exclude=tuple(m.slots for m in size.held_out if m.task is None),
+                                             per_task=_per_task(size, lambda t: {"exclude": [m.slots for m in
+                                                                                             size.maps(t)]}),
                                              **({"slot_radius": size.slot_radius} if size.held_out else {})))
+
+
+def _per_task(size: RecipeSize, maps) -> dict[int, dict[str, Any]]:
+    """The placements' ``per_task`` of a size whose tasks differ: each task's objects and ``maps(task)``."""
+    if not size.per_task:
+        return {}
+    return {t: {**size.layout(t).model_dump(mode="json"), **maps(t)} for t in size.tasks}
 
 
 def val_spec(size: RecipeSize, split: ValSplit):
@@ -270,12 +402,20 @@ def val_spec(size: RecipeSize, split: ValSplit):
     rec = record_spec(size)
     placements = rec.placements.model_dump(mode="json") | {"seed": split.seed}
     if split.layouts == "held_out":
+        # the target stays at its held-out slot: no trial roams
+        def held(maps):
+            return {"roam": [], "require": [m.slots for m in maps if m.measured_by == "val"],
+                    "exclude": [m.slots for m in maps if m.measured_by != "val"]}
+
         placements |= {"shuffle_fraction": 1.0, "slot_radius": size.slot_radius,
-                       "require": [m.slots for m in size.held_out if m.measured_by == "val"],
-                       "exclude": [m.slots for m in size.held_out if m.measured_by != "val"]}
-    return EvalSpec.model_validate({**rec.model_dump(mode="json"), "trials_per_task": split.trials,
-                                    "render_cameras": True, "actions_per_chunk": eval_spec(size).actions_per_chunk,
-                                    "placements": placements, "split": split.name})
+                       **held([m for m in size.held_out if m.task is None])}
+        if size.per_task:
+            placements["per_task"] = _per_task(size, lambda t: held(size.maps(t)))
+    spec = {**rec.model_dump(mode="json"), "trials_per_task": split.trials, "render_cameras": True,
+            "actions_per_chunk": eval_spec(size).actions_per_chunk, "placements": placements, "split": split.name}
+    if split.layouts == "held_out":
+        spec.pop("goals", None)  # every trial's goal is the target its held-out slot names
+    return EvalSpec.model_validate(spec)
 
 
 def test_spec(size: RecipeSize):
