@@ -115,6 +115,8 @@ def resolve_tasks(spec: EvalSpec) -> list[TaskRef]:
 
 
 CONTROL_HZ = 20  # LIBERO's control frequency: one env.step is 1/20 s
+#: tags the numpy stream of the language control's object draws (instruction_control other_object)
+CONTROL_STREAM = 0x1A9C71
 
 
 class LiberoTaskEnv:
@@ -167,6 +169,14 @@ class LiberoTaskEnv:
             pool = goals.candidates(spec.goals, t.bddl_file, target, region, movable,
                                     held_out_pairs(spec.goals.held_out), self._where)
             self._goal = (base, self.instruction, target, pool)
+        self._told = self.instruction  # the trial's instruction before a language control
+        self._control_pool: list[str] = []
+        if spec.instruction_control == "other_object":
+            from wamcore.eval import goals
+
+            goal_state, movable = scene_goal(t)
+            _, target, region = goals.single_goal(goal_state, movable, self._where)
+            self._control_pool = sorted(o for o in movable if not region.startswith(o + "_"))  # not the container
         if spec.placements is not None:  # recording from wide placements instead of the official states
 
             self.init_states = sample_init_states(self.env, spec.placements, task, spec.trials_per_task,
@@ -225,6 +235,8 @@ class LiberoTaskEnv:
         self._run(self.env.reset, render=False)
         if self._goal is not None:  # after the reset, which a hard reset rebuilds the problem in
             self._name_goal(trial)
+        if self.spec.instruction_control != "none":
+            self._control_instruction(trial)
         # robosuite keeps the gripper's command integrator across resets that reuse the sim
         # (hard_reset=false); a new env starts it at zero, so an episode must not depend on the last
         for robot in self.env.env.robots:
@@ -250,6 +262,34 @@ class LiberoTaskEnv:
         e = self.env.env
         e.parsed_problem["goal_state"] = goal_state
         e.obj_of_interest = [obj if o == target else o for o in e.obj_of_interest]
+
+    def _control_instruction(self, trial: int) -> None:
+        """The language control's instruction for this trial; the goal (and success) stay."""
+        told = self.instruction if self._goal is not None else self._told
+        if self.spec.instruction_control == "blank":
+            self.instruction = ""
+            return
+        from wamcore.eval import goals
+
+        goal = self.goal_objects()
+        pool = [o for o in self._control_pool if o not in goal]
+        if not goal or not pool:
+            raise EvalInputError(f"instruction_control: {self._where} has no other movable object to name "
+                                 f"(goal {goal}, scene {self._control_pool})")
+        obj = pool[int(np.random.default_rng([CONTROL_STREAM, self._task, trial]).integers(len(pool)))]
+        self.instruction = goals.rewrite([], told, goal[0], obj, self._where)[1]
+
+    def told_objects(self) -> list[str]:
+        """The objects the instruction this trial told names to be moved (adherence: one of them
+        lifted); the goal's container ("in the basket") is not one of them."""
+        import re
+
+        from wamcore.eval.goals import phrase
+
+        e = self.env.env
+        regions = [str(a) for g in e.parsed_problem["goal_state"] for a in list(g)[2:]]
+        return sorted(o for o in e.objects_dict if not any(r.startswith(o + "_") for r in regions)
+                      and re.search(rf"\b{re.escape(phrase(o))}\b", self.instruction, flags=re.IGNORECASE))
 
     def step(self, action: np.ndarray, render: bool = True):
         """One control step; with on-demand rendering, camera images are in obs only if ``render``."""

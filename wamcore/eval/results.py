@@ -190,7 +190,30 @@ def summarize(records: list[dict], spec: EvalSpec | None = None) -> dict[str, An
     grasp = grasp_summary(records)
     if grasp is not None:
         out["grasp"] = grasp
+    told = instruction_summary(records)
+    if told is not None:
+        out["instruction"] = told
     return out
+
+
+def instruction_summary(records: list[dict]) -> dict[str, Any] | None:
+    """What the instruction told against what was lifted (each record's ``told_objects``,
+    ``goal_objects``, ``lifted``): adherence is a told object lifted; where the instruction named
+    another object than the goal's (a language control), lifting the goal's object is collapse.
+    None when no record says."""
+    rows = [r for r in records if isinstance(r.get("told_objects"), list)]
+    if not rows:
+        return None
+
+    def lifted(r, names):
+        return bool(set(r.get("lifted") or ()) & set(names))
+
+    other = [r for r in rows if r["told_objects"] and not set(r["told_objects"]) & set(r.get("goal_objects") or ())]
+    named = [r for r in rows if r["told_objects"]]
+    return {"episodes": len(rows), "told_nothing": len(rows) - len(named), "told_another_object": len(other),
+            "told_lifted": sum(lifted(r, r["told_objects"]) for r in named),
+            "goal_lifted_when_told_another": sum(lifted(r, r.get("goal_objects") or ()) for r in other),
+            "told_lifted_when_told_another": sum(lifted(r, r["told_objects"]) for r in other)}
 
 
 #: a first close with the gripper this near the goal object in x-y (m) counts as over it: the
@@ -244,6 +267,15 @@ def summary_markdown(summary: dict[str, Any]) -> str:
                   f"{g['closed_over_object']} over it (within {100 * g['radius_m']:.0f} cm), "
                   f"{g['closed_beside']} beside it, {g['never_closed']} never closed; median offset "
                   f"x-y {_cm(g['median_close_xy_m'])}, z {_cm(g['median_close_z_m'])}"]
+    t = summary.get("instruction")
+    if t:
+        named = t["episodes"] - t["told_nothing"]
+        lines += ["", f"What the instruction told ({t['episodes']} episodes): a told object lifted in "
+                  f"{t['told_lifted']} of the {named} that named one"
+                  + (f"; told another object than the goal's in {t['told_another_object']}: the told one lifted in "
+                     f"{t['told_lifted_when_told_another']}, the goal's in {t['goal_lifted_when_told_another']}"
+                     if t["told_another_object"] else "")
+                  + (f"; told nothing in {t['told_nothing']}" if t["told_nothing"] else "")]
     return "\n".join(lines) + "\n"
 
 

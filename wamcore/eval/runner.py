@@ -340,6 +340,7 @@ def run_eval(
                     extra = {**(extra or {}), "state_sha256": payload["state_sha256"],
                              # which objects left the table: adherence when the instruction names another
                              "lifted": payload.get("lifted", []), "goal_objects": payload.get("goal_objects", []),
+                             "told_objects": payload.get("told_objects", []),
                              # where the gripper first closed against the goal object (grasp failures)
                              "approach": payload.get("approach"), "instruction": w.job.instruction}
                     record(w.job, payload["success"], payload["steps"], None, extra)

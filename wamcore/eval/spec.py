@@ -96,6 +96,10 @@ class EvalSpec(StrictModel):
     #: ``task.language``; ``task`` always that, ``bddl`` always the file's; ``auto`` is left out of
     #: the saved spec
     instruction_source: Literal["auto", "task", "bddl"] = "auto"
+    #: a language control (issue 40), the goal unchanged: ``blank`` tells the policy "",
+    #: ``other_object`` tells it the instruction with the goal object replaced by another movable
+    #: object of the scene (drawn per trial); ``none`` (left out of the saved spec) tells it as is
+    instruction_control: Literal["none", "blank", "other_object"] = "none"
     #: trials whose goal and instruction name another object of the scene (wamcore.eval.goals; a
     #: recording's, issue 40); None (left out of the saved spec): every trial the task's own goal
     goals: GoalSpec | None = None
@@ -109,6 +113,8 @@ class EvalSpec(StrictModel):
                     data.pop(k, None)
             if data.get("instruction_source") == "auto":
                 data.pop("instruction_source")
+            if data.get("instruction_control") == "none":
+                data.pop("instruction_control")
         return data
 
     @model_validator(mode="after")

@@ -135,7 +135,8 @@ def worker_main(conn, spec_json: str, extractor_ref: str | None, extractor_kwarg
             write_mp4(os.path.join(video_dir, video_name(job["suite"], job["task"], job["episode"])), frames,
                       fps=CONTROL_HZ // video_every)
         out = {"success": success, "steps": step, "state_sha256": state_digest(env.sim_state()),
-               "lifted": env.lifted(), "goal_objects": env.goal_objects(), "approach": env.approach()}
+               "lifted": env.lifted(), "goal_objects": env.goal_objects(), "told_objects": env.told_objects(),
+               "approach": env.approach()}
         if record_steps:
             out["frames"] = take_frames()
             out["success_step"] = first_success
