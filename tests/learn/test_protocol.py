@@ -212,7 +212,7 @@ def test_split_verdict_finds_held_out_recordings_and_coinciding_val_layouts():
     rec = [{"key": "r/0/0", "task": 0, "placement": own}, {"key": "r/0/1", "task": 0, "placement": swapped}]
     tests = {("libero_object", 0): [slots]}
     fresh = {"alphabet_soup_1": [0.0, 0.3, 0, 0], "butter_1": [0.2, 0.0, 0, 0], "milk_1": [0.0, 0.0, 0, 0]}
-    val = {"val_a": {"seed": 5000, "require": [{"alphabet_soup_1": "milk_1"}],
+    val = {"val_a": {"seed": 5000, "require": {0: [{"alphabet_soup_1": "milk_1"}]},
                      "layouts": [{"key": "val_a/0/0", "task": 0, "placement": fresh}]}}
     good = split_verdict(rec[:1], {0: slots}, tests, val, [swap], 0.05)
     assert good["ok"] and good["problems"] == [] and good["val"]["val_a"]["min_distance_to_recording_m"] > 0.2
@@ -220,7 +220,7 @@ def test_split_verdict_finds_held_out_recordings_and_coinciding_val_layouts():
     assert bad["recorded_held_out"] == [{"key": "r/0/1", "held_out": "swap"}] and not bad["ok"]
     assert "held_out 'swap': recorded in r/0/1" in bad["problems"]
     # a val layout within 1 cm of the recording and of a test init state, and one without its map
-    copies = {"val_b": {"seed": 5001, "require": [{"alphabet_soup_1": "milk_1"}],
+    copies = {"val_b": {"seed": 5001, "require": {0: [{"alphabet_soup_1": "milk_1"}]},
                         "layouts": [{"key": "val_b/0/0", "task": 0, "placement": own}]}}
     got = split_verdict(rec[:1], {0: slots}, tests, copies, [swap], 0.05)
     assert got["val"]["val_b"]["coincide_with_recording"] and got["val"]["val_b"]["coincide_with_test"]

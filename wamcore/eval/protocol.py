@@ -129,7 +129,8 @@ def split_verdict(rec: Sequence[dict[str, Any]], slot_xy: dict[int, dict[str, Se
     slot); no validation layout coincides (every object within the coincidence distance) with a
     recorded placement or a test init state; every validation layout holds one of its required
     maps. ``rec``: rows of ``recorded_placements``; ``slot_xy``: task -> official state-0 poses;
-    ``tests``: (suite, task) -> init-state poses; ``val``: name -> {seed, layouts (rows), require}.
+    ``tests``: (suite, task) -> init-state poses; ``val``: name -> {seed, layouts (rows), require
+    (task -> maps)}.
     ``ok`` is true when nothing is found; ``problems`` name each finding."""
     from wamcore.eval.placements import at_slots, coincidences, distance
 
@@ -142,9 +143,7 @@ def split_verdict(rec: Sequence[dict[str, Any]], slot_xy: dict[int, dict[str, Se
     by_task = {t: [r["placement"] for r in rec if r["task"] == t] for t in tasks}
     splits = {}
     for name, v in val.items():
-        layouts = v["layouts"]
-        # the maps a layout must hold: one list for every task, or task -> its own list
-        required = v["require"] if isinstance(v["require"], dict) else {x["task"]: v["require"] for x in layouts}
+        layouts, required = v["layouts"], v["require"]  # require: task -> the maps its layouts must hold
         vs_test = coincidences(layouts, tests)
         vs_rec = coincidences(layouts, {("recording", t): by_task[t] for t in tasks})
         missing = [x["key"] for x in layouts if required.get(x["task"]) and not any(
